@@ -1,0 +1,195 @@
+"""Episodic advantage actor-critic, as in the paper (section 2.1).
+
+Each iteration samples `episodes_per_update` whole episodes from the current policy, computes
+discounted Monte-Carlo returns, uses `advantage = return - V(s)` (the value baseline has one
+hidden layer of 10 ReLU units in the paper), and takes one Adam step on
+
+    actor:  -mean_t[log pi(a_t|s_t) * advantage_t] - entropy_coef * entropy
+    critic: value_coef * mean_t[(return_t - V(s_t))^2]
+
+Choices where the paper is silent (all options): the actor has one hidden layer of 32 ReLU
+units; losses average over the valid steps of the batch (not sums); advantages are not
+normalised; the actor and critic have separate Adam optimisers; no bootstrap at truncation
+(the paper's Monte-Carlo return), `bootstrap_truncation=True` adds gamma * V(s_T) there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from evoac import networks
+from evoac.config import option
+from evoac.envs import Trajectory, env_dims, rollout
+
+
+@dataclass(frozen=True)
+class A2CConfig:
+    actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
+    critic_hidden: tuple[int, ...] = option((10,), "critic hidden layer sizes (paper: 10)", low=1)
+    activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
+    gamma: float = option(0.99, "discount factor", low=0.0, high=1.0)
+    actor_lr: float = option(0.01, "actor Adam learning rate", low=0.0, low_open=True)
+    critic_lr: float = option(0.01, "critic Adam learning rate", low=0.0, low_open=True)
+    episodes_per_update: int = option(1, "episodes sampled per gradient update", low=1)
+    entropy_coef: float = option(0.0, "weight of the policy entropy bonus", low=0.0)
+    value_coef: float = option(1.0, "weight of the value loss", low=0.0, low_open=True)
+    normalize_advantages: bool = option(False, "standardise advantages within a batch")
+    bootstrap_truncation: bool = option(False, "bootstrap V(s_T) when the time limit cuts")
+    max_grad_norm: float = option(0.0, "global gradient-norm clip (0: no clip)", low=0.0)
+
+
+class A2CState(struct.PyTreeNode):
+    actor_params: Any
+    critic_params: Any
+    actor_opt_state: Any
+    critic_opt_state: Any
+
+
+def discounted_returns(
+    rewards: jax.Array,
+    terminated: jax.Array,
+    truncated: jax.Array,
+    gamma: float,
+    bootstrap_values: jax.Array | None = None,
+) -> jax.Array:
+    """Discounted Monte-Carlo return of every step of one padded episode.
+
+    `G_t = r_t + gamma * G_{t+1}`, cut at `terminated`; at `truncated` the tail is
+    `gamma * bootstrap_values[t]` when given (V of the next observation), else zero.
+    Steps after the end carry zero rewards, so their returns are zero and ignored.
+    """
+    ends = terminated | truncated
+    tails = jnp.zeros_like(rewards)
+    if bootstrap_values is not None:
+        tails = jnp.where(truncated & ~terminated, bootstrap_values, 0.0)
+
+    def body(next_return, inputs):
+        reward, end, tail = inputs
+        g = reward + gamma * jnp.where(end, tail, next_return)
+        return g, g
+
+    _, returns = jax.lax.scan(body, jnp.float32(0.0), (rewards, ends, tails), reverse=True)
+    return returns
+
+
+class A2C:
+    """A2C learner: static settings here, all changing data in `A2CState`."""
+
+    def __init__(self, config: A2CConfig, env: Any, env_params: Any, horizon: int):
+        self.config = config
+        self.env, self.env_params, self.horizon = env, env_params, horizon
+        self.obs_dim, self.num_actions = env_dims(env, env_params)
+        self.actor = networks.make_actor(config.actor_hidden, self.num_actions, config.activation)
+        self.critic = networks.make_critic(config.critic_hidden, config.activation)
+        self.actor_opt = self._optimizer(config.actor_lr)
+        self.critic_opt = self._optimizer(config.critic_lr)
+        self.episodes_per_iteration = config.episodes_per_update
+
+    def _optimizer(self, lr: float) -> optax.GradientTransformation:
+        if self.config.max_grad_norm > 0:
+            return optax.chain(optax.clip_by_global_norm(self.config.max_grad_norm), optax.adam(lr))
+        return optax.adam(lr)
+
+    def init(self, key: jax.Array) -> A2CState:
+        actor_key, critic_key = jax.random.split(key)
+        actor_params = networks.init_params(self.actor, actor_key, self.obs_dim)
+        return self.init_from_actor(actor_params, critic_key)
+
+    def init_from_actor(self, actor_params: Any, critic_key: jax.Array) -> A2CState:
+        """A fresh critic and optimisers around given actor parameters (used by the hybrids)."""
+        critic_params = networks.init_params(self.critic, critic_key, self.obs_dim)
+        return A2CState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            actor_opt_state=self.actor_opt.init(actor_params),
+            critic_opt_state=self.critic_opt.init(critic_params),
+        )
+
+    def policy_params(self, state: A2CState) -> Any:
+        return state.actor_params
+
+    def sample_episodes(self, actor_params: Any, key: jax.Array, num_episodes: int) -> Trajectory:
+        """`num_episodes` episodes of the stochastic policy, batched on a leading axis."""
+
+        def policy(obs, k):
+            return networks.act(self.actor, actor_params, obs, k, greedy=False)
+
+        keys = jax.random.split(key, num_episodes)
+        return jax.vmap(lambda k: rollout(self.env, self.env_params, policy, k, self.horizon))(keys)
+
+    def losses(self, actor_params: Any, critic_params: Any, batch: Trajectory) -> tuple:
+        cfg = self.config
+        values = self.critic.apply(critic_params, batch.obs)[..., 0]
+        bootstrap = None
+        if cfg.bootstrap_truncation:
+            bootstrap = jax.lax.stop_gradient(self.critic.apply(critic_params, batch.next_obs)[..., 0])
+        returns = jax.vmap(discounted_returns, in_axes=(0, 0, 0, None, 0 if bootstrap is not None else None))(
+            batch.rewards, batch.terminated, batch.truncated, cfg.gamma, bootstrap
+        )
+        mask = batch.valid.astype(jnp.float32)
+        count = jnp.maximum(mask.sum(), 1.0)
+        advantages = jax.lax.stop_gradient(returns - values)
+        if cfg.normalize_advantages:
+            mean = (advantages * mask).sum() / count
+            std = jnp.sqrt((((advantages - mean) * mask) ** 2).sum() / count)
+            advantages = (advantages - mean) / (std + 1e-8)
+        logits = self.actor.apply(actor_params, batch.obs)
+        log_probs = jax.nn.log_softmax(logits)
+        taken = jnp.take_along_axis(log_probs, batch.actions[..., None], axis=-1)[..., 0]
+        entropy = -(jnp.exp(log_probs) * log_probs).sum(-1)
+        policy_loss = -(taken * advantages * mask).sum() / count
+        entropy_mean = (entropy * mask).sum() / count
+        value_loss = (((returns - values) ** 2) * mask).sum() / count
+        actor_loss = policy_loss - cfg.entropy_coef * entropy_mean
+        return actor_loss, cfg.value_coef * value_loss, (policy_loss, value_loss, entropy_mean)
+
+    def update(self, state: A2CState, batch: Trajectory) -> tuple[A2CState, dict]:
+        """One Adam step of actor and critic on a batch of episodes."""
+
+        def actor_objective(actor_params):
+            actor_loss, _, aux = self.losses(actor_params, state.critic_params, batch)
+            return actor_loss, aux
+
+        def critic_objective(critic_params):
+            return self.losses(state.actor_params, critic_params, batch)[1]
+
+        (_, (policy_loss, value_loss, entropy)), actor_grads = jax.value_and_grad(
+            actor_objective, has_aux=True
+        )(state.actor_params)
+        critic_grads = jax.grad(critic_objective)(state.critic_params)
+        actor_updates, actor_opt_state = self.actor_opt.update(
+            actor_grads, state.actor_opt_state, state.actor_params
+        )
+        critic_updates, critic_opt_state = self.critic_opt.update(
+            critic_grads, state.critic_opt_state, state.critic_params
+        )
+        new_state = A2CState(
+            actor_params=optax.apply_updates(state.actor_params, actor_updates),
+            critic_params=optax.apply_updates(state.critic_params, critic_updates),
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+        )
+        metrics = {
+            "losses/policy": policy_loss,
+            "losses/value": value_loss,
+            "losses/entropy": entropy,
+        }
+        return new_state, metrics
+
+    def step(self, state: A2CState, key: jax.Array) -> tuple[A2CState, dict]:
+        batch = self.sample_episodes(state.actor_params, key, self.config.episodes_per_update)
+        state, metrics = self.update(state, batch)
+        returns = batch.episode_return
+        metrics |= {
+            "train/return_mean": returns.mean(),
+            "train/return_max": returns.max(),
+            "train/episodes": jnp.int32(returns.shape[0]),
+            "train/steps": batch.length.sum(),
+        }
+        return state, metrics

@@ -1,0 +1,153 @@
+"""Typed, documented, validated configuration fields shared by every algorithm.
+
+A config is a frozen dataclass whose fields are declared with `option(...)`: the help text
+becomes `--help`, and the bounds and choices are checked by `validate` before anything runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from typing import Any
+
+from evoac.envs import EvoacError
+
+
+def option(
+    default: Any,
+    help: str,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    choices: tuple[Any, ...] | None = None,
+) -> Any:
+    """A config field with its documentation and its allowed range or choices.
+
+    `low` is inclusive unless `low_open` (then the value must be strictly greater).
+    """
+    metadata = {"help": help, "low": low, "high": high, "low_open": low_open, "choices": choices}
+    if isinstance(default, list | dict):
+        raise TypeError("use tuples for sequence defaults so configs stay hashable")
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def field_help(config_cls: type) -> list[tuple[str, str, Any]]:
+    """`(name, help, default)` for every field of a config class."""
+    return [
+        (f.name, f.metadata.get("help", ""), f.default) for f in dataclasses.fields(config_cls)
+    ]
+
+
+def _allowed(meta: dict) -> str:
+    if meta.get("choices"):
+        return "one of " + ", ".join(map(str, meta["choices"]))
+    low, high = meta.get("low"), meta.get("high")
+    parts = []
+    if low is not None:
+        parts.append(f"{'>' if meta.get('low_open') else '>='} {low}")
+    if high is not None:
+        parts.append(f"<= {high}")
+    return " and ".join(parts)
+
+
+def _check_value(name: str, value: Any, meta: dict) -> None:
+    values = value if isinstance(value, tuple) else (value,)
+    for v in values:
+        if meta.get("choices") and v not in meta["choices"]:
+            raise EvoacError(f"{name}={v!r} is not allowed; expected {_allowed(meta)}")
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            continue
+        low, high = meta.get("low"), meta.get("high")
+        too_low = low is not None and (v <= low if meta.get("low_open") else v < low)
+        too_high = high is not None and v > high
+        if too_low or too_high or v != v:
+            raise EvoacError(f"{name}={v!r} is out of range; expected {_allowed(meta)}")
+
+
+def validate(config: Any) -> Any:
+    """Check every field of `config` against its declared range and choices; return it."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            validate(value)
+        else:
+            _check_value(f.name, value, f.metadata)
+    return config
+
+
+def _field_type(config_cls: type, name: str) -> Any:
+    return typing.get_type_hints(config_cls)[name]
+
+
+def _coerce(name: str, text: str, hint: Any) -> Any:
+    """Parse the text of `--set name=text` into the field's declared type."""
+    origin = typing.get_origin(hint)
+    try:
+        if hint is bool:
+            lowered = text.strip().lower()
+            if lowered in ("true", "1", "yes", "on"):
+                return True
+            if lowered in ("false", "0", "no", "off"):
+                return False
+            raise ValueError
+        if hint is int:
+            return int(text)
+        if hint is float:
+            return float(text)
+        if hint is str:
+            return text
+        if origin is tuple:
+            (item_type, *_) = typing.get_args(hint)
+            raw = json.loads(text) if text.strip().startswith("[") else text.split(",")
+            if isinstance(raw, int | float):
+                raw = [raw]
+            items = [str(x).strip() for x in raw if str(x).strip() != ""]
+            return tuple(item_type(x) for x in items)
+        if origin in (typing.Union, types.UnionType):
+            for arg in typing.get_args(hint):
+                if arg is type(None) and text.lower() in ("none", "null"):
+                    return None
+            for arg in typing.get_args(hint):
+                if arg is not type(None):
+                    return _coerce(name, text, arg)
+    except (ValueError, TypeError, json.JSONDecodeError):
+        pass
+    type_name = getattr(hint, "__name__", str(hint))
+    raise EvoacError(f"{name}={text!r} is not a valid {type_name}")
+
+
+def apply_overrides(config: Any, overrides: dict[str, Any]) -> Any:
+    """Return `config` with `overrides` applied; string values are parsed to the field type."""
+    names = {f.name for f in dataclasses.fields(config)}
+    updates = {}
+    for name, value in overrides.items():
+        if name not in names:
+            raise EvoacError(
+                f"unknown field {name!r} for {type(config).__name__}; "
+                f"valid fields: {', '.join(sorted(names))}"
+            )
+        hint = _field_type(type(config), name)
+        if isinstance(value, str) and hint is not str:
+            value = _coerce(name, value, hint)
+        elif isinstance(value, list):
+            value = tuple(value)
+        updates[name] = value
+    return validate(dataclasses.replace(config, **updates))
+
+
+def parse_set_args(items: list[str]) -> dict[str, str]:
+    """`["gamma=0.9", "actor_lr=1e-3"]` -> `{"gamma": "0.9", "actor_lr": "1e-3"}`."""
+    parsed = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise EvoacError(f"--set {item!r} is not of the form field=value")
+        parsed[name.strip()] = value.strip()
+    return parsed
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}

@@ -1,0 +1,256 @@
+"""Evolution strategies on the flattened actor parameters (paper section 2.2).
+
+A strategy holds only static settings; its state is an immutable pytree. The interface is
+ask / tell with fitness *maximised*:
+
+    state = strategy.init(key, mean)
+    population = strategy.ask(key, state)          # [population_size, num_dims]
+    state = strategy.tell(key, state, population, fitness)
+    strategy.mean(state)                           # the current policy's parameters
+    strategy.with_mean(state, mean)                # re-centre (used by vanilla E-A2C)
+
+The paper's two variants are `WeightedES` and `BestES`.
+
+Reading of "normalize this" (the paper is ambiguous): the paper's settings (population 50,
+std 0.1, lr 0.001) are those of the classic NES-on-CartPole recipe, whose update is
+`mean += lr / (population * std) * sum_i w_i eps_i` with z-scored returns `w`. That is the
+default `step_normalization="population"`; `"unit"` instead moves `lr` along the unit vector
+of `sum_i w_i eps_i`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from evoac import networks
+from evoac.config import option
+from evoac.envs import EvoacError, env_dims, episode_returns
+
+
+def zscore_shaping(fitness: jax.Array) -> jax.Array:
+    return (fitness - fitness.mean()) / (fitness.std() + 1e-8)
+
+
+def centered_rank_shaping(fitness: jax.Array) -> jax.Array:
+    ranks = jnp.argsort(jnp.argsort(fitness)).astype(jnp.float32)
+    return ranks / jnp.maximum(fitness.shape[0] - 1, 1) - 0.5
+
+
+def raw_shaping(fitness: jax.Array) -> jax.Array:
+    return fitness
+
+
+FITNESS_SHAPINGS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "zscore": zscore_shaping,
+    "centered_rank": centered_rank_shaping,
+    "raw": raw_shaping,
+}
+
+
+class PaperESState(struct.PyTreeNode):
+    mean: jax.Array
+    parent_fitness: jax.Array  # fitness of the current parent (BestES with keep_parent)
+
+
+def gaussian_noise(key: jax.Array, population_size: int, num_dims: int, antithetic: bool) -> jax.Array:
+    """Standard normal perturbations; antithetic pairs are `eps, -eps`."""
+    if not antithetic:
+        return jax.random.normal(key, (population_size, num_dims))
+    half = jax.random.normal(key, ((population_size + 1) // 2, num_dims))
+    return jnp.concatenate([half, -half])[:population_size]
+
+
+@dataclass(frozen=True)
+class WeightedES:
+    """Reward-weighted combination of the noises (the paper's Fig. 6)."""
+
+    population_size: int
+    std: float
+    learning_rate: float
+    fitness_shaping: str = "zscore"
+    antithetic: bool = False
+    step_normalization: str = "population"
+
+    def init(self, key: jax.Array, mean: jax.Array) -> PaperESState:
+        return PaperESState(mean=mean, parent_fitness=jnp.float32(-jnp.inf))
+
+    def ask(self, key: jax.Array, state: PaperESState) -> jax.Array:
+        eps = gaussian_noise(key, self.population_size, state.mean.shape[0], self.antithetic)
+        return state.mean + self.std * eps
+
+    def tell(
+        self, key: jax.Array, state: PaperESState, population: jax.Array, fitness: jax.Array
+    ) -> PaperESState:
+        eps = (population - state.mean) / self.std
+        weights = FITNESS_SHAPINGS[self.fitness_shaping](fitness)
+        direction = weights @ eps
+        if self.step_normalization == "unit":
+            step = self.learning_rate * direction / (jnp.linalg.norm(direction) + 1e-8)
+        else:
+            step = self.learning_rate / (self.population_size * self.std) * direction
+        return state.replace(mean=state.mean + step, parent_fitness=fitness.mean())
+
+    def mean(self, state: PaperESState) -> jax.Array:
+        return state.mean
+
+    def with_mean(self, state: PaperESState, mean: jax.Array) -> PaperESState:
+        return state.replace(mean=mean)
+
+
+@dataclass(frozen=True)
+class BestES:
+    """The best candidate of the generation becomes the parent (the paper's Fig. 7).
+
+    With `keep_parent`, the parent survives unless a child beats the fitness it had when it was
+    itself selected (one episode, so a lucky parent can linger: that is the trade-off).
+    """
+
+    population_size: int
+    std: float
+    antithetic: bool = False
+    keep_parent: bool = False
+
+    def init(self, key: jax.Array, mean: jax.Array) -> PaperESState:
+        return PaperESState(mean=mean, parent_fitness=jnp.float32(-jnp.inf))
+
+    def ask(self, key: jax.Array, state: PaperESState) -> jax.Array:
+        eps = gaussian_noise(key, self.population_size, state.mean.shape[0], self.antithetic)
+        return state.mean + self.std * eps
+
+    def tell(
+        self, key: jax.Array, state: PaperESState, population: jax.Array, fitness: jax.Array
+    ) -> PaperESState:
+        best = jnp.argmax(fitness)
+        replace = fitness[best] > state.parent_fitness if self.keep_parent else jnp.bool_(True)
+        return state.replace(
+            mean=jnp.where(replace, population[best], state.mean),
+            parent_fitness=jnp.where(replace, fitness[best], state.parent_fitness),
+        )
+
+    def mean(self, state: PaperESState) -> jax.Array:
+        return state.mean
+
+    def with_mean(self, state: PaperESState, mean: jax.Array) -> PaperESState:
+        return state.replace(mean=mean)
+
+
+STRATEGY_DESCRIPTIONS: dict[str, str] = {
+    "paper": "the paper's ES: reward-weighted (selection=weighted) or best candidate (best)",
+}
+
+
+def strategy_names() -> list[str]:
+    return list(STRATEGY_DESCRIPTIONS)
+
+
+def make_strategy(
+    name: str,
+    *,
+    selection: str,
+    population_size: int,
+    std: float,
+    learning_rate: float,
+    num_dims: int,
+    fitness_shaping: str = "zscore",
+    antithetic: bool = False,
+    step_normalization: str = "population",
+    keep_parent: bool = False,
+) -> Any:
+    """Build the strategy called `name`; `paper` picks weighted or best by `selection`."""
+    if name == "paper":
+        if selection == "best":
+            return BestES(population_size, std, antithetic, keep_parent)
+        return WeightedES(
+            population_size, std, learning_rate, fitness_shaping, antithetic, step_normalization
+        )
+    raise EvoacError(f"unknown strategy {name!r}; valid strategies: {', '.join(strategy_names())}")
+
+
+@dataclass(frozen=True)
+class ESConfig:
+    actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
+    activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
+    strategy: str = option("paper", "ES strategy (see `evoac list`)")
+    selection: str = option(
+        "weighted", "paper strategy: weighted combination or best candidate", choices=("weighted", "best")
+    )
+    population_size: int = option(50, "candidates per generation", low=2)
+    noise_std: float = option(0.1, "std of the Gaussian parameter noise", low=0.0, low_open=True)
+    learning_rate: float = option(0.001, "step size of the weighted update", low=0.0, low_open=True)
+    fitness_shaping: str = option(
+        "zscore", "weights from returns (weighted ES)", choices=tuple(FITNESS_SHAPINGS)
+    )
+    step_normalization: str = option(
+        "population", "weighted step: lr/(pop*std)*sum or lr*unit vector", choices=("population", "unit")
+    )
+    antithetic: bool = option(False, "mirrored noise pairs eps, -eps")
+    keep_parent: bool = option(False, "best ES: keep the parent unless a child beats it")
+    greedy_actions: bool = option(True, "candidates act greedily (argmax) in their episode")
+
+
+class ES:
+    """Evolution strategy on the actor: one episode per candidate, fitness = its return."""
+
+    def __init__(self, config: ESConfig, env: Any, env_params: Any, horizon: int):
+        self.config = config
+        self.env, self.env_params, self.horizon = env, env_params, horizon
+        self.obs_dim, self.num_actions = env_dims(env, env_params)
+        self.actor = networks.make_actor(config.actor_hidden, self.num_actions, config.activation)
+        template = networks.init_params(self.actor, jax.random.PRNGKey(0), self.obs_dim)
+        flat, self.unravel = ravel_pytree(template)
+        self.num_dims = flat.shape[0]
+        self.strategy = make_strategy(
+            config.strategy,
+            selection=config.selection,
+            population_size=config.population_size,
+            std=config.noise_std,
+            learning_rate=config.learning_rate,
+            num_dims=self.num_dims,
+            fitness_shaping=config.fitness_shaping,
+            antithetic=config.antithetic,
+            step_normalization=config.step_normalization,
+            keep_parent=config.keep_parent,
+        )
+        self.episodes_per_iteration = config.population_size
+
+    def init(self, key: jax.Array) -> Any:
+        actor_key, strategy_key = jax.random.split(key)
+        flat, _ = ravel_pytree(networks.init_params(self.actor, actor_key, self.obs_dim))
+        return self.strategy.init(strategy_key, flat)
+
+    def policy_params(self, state: Any) -> Any:
+        return self.unravel(self.strategy.mean(state))
+
+    def evaluate_candidates(self, population: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """One episode per candidate; returns `(returns, lengths)`, each `[population]`."""
+
+        def one(flat, k):
+            params = self.unravel(flat)
+
+            def policy(obs, pk):
+                return networks.act(self.actor, params, obs, pk, greedy=self.config.greedy_actions)
+
+            returns, lengths = episode_returns(self.env, self.env_params, policy, k, self.horizon, 1)
+            return returns[0], lengths[0]
+
+        return jax.vmap(one)(population, jax.random.split(key, population.shape[0]))
+
+    def step(self, state: Any, key: jax.Array) -> tuple[Any, dict]:
+        ask_key, eval_key, tell_key = jax.random.split(key, 3)
+        population = self.strategy.ask(ask_key, state)
+        returns, lengths = self.evaluate_candidates(population, eval_key)
+        state = self.strategy.tell(tell_key, state, population, returns)
+        metrics = {
+            "train/return_mean": returns.mean(),
+            "train/return_max": returns.max(),
+            "train/episodes": jnp.int32(population.shape[0]),
+            "train/steps": lengths.sum(),
+        }
+        return state, metrics

@@ -1,0 +1,461 @@
+"""Train many seeds as one compiled program; the only module that does I/O.
+
+Structure of the compiled chunk (compiled once per run, reused for every chunk):
+
+    scan over eval blocks                       (unbatched: one block index for all seeds)
+      vmap over seeds
+        scan over `iterations_per_block` iterations of `algorithm.step`
+        evaluate the current policy on `eval_episodes` episodes
+
+A block holds `ceil(eval_every / episodes_per_iteration)` iterations, so evaluation happens
+every `eval_every` training episodes or at the next iteration boundary after it. Iteration
+`i` of a seed uses the key `fold_in(train_key, i)`, so results do not depend on the chunk size
+or on the other seeds in the batch. A seed stops training (and spending episodes) once it is
+solved (with `early_stop`), or if it diverges; the run ends when no seed is still training.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization, struct
+
+from evoac import analysis, networks
+from evoac.config import option, to_dict, validate
+from evoac.envs import EnvSpec, EvoacError, episode_returns, make_env
+from evoac.registry import build_config, get_entry
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Settings of a run that are not hyperparameters of the algorithm."""
+
+    algo: str = option("a2c", "algorithm name")
+    env_id: str = option("CartPole-v0", "environment id")
+    preset: str = option("paper", "named configuration of the algorithm")
+    seed: int = option(0, "first seed; seeds are seed..seed+num_seeds-1", low=0)
+    num_seeds: int = option(10, "number of seeds trained at once", low=1)
+    max_episodes: int = option(1000, "training-episode budget per seed", low=1)
+    eval_every: int = option(50, "training episodes between evaluations", low=1)
+    eval_episodes: int = option(100, "episodes per evaluation", low=1)
+    eval_greedy: bool = option(True, "evaluate the greedy (argmax) policy")
+    early_stop: bool = option(True, "a seed stops training once it is solved and hit")
+    chunk_blocks: int = option(0, "eval blocks per compiled chunk (0: about 20 chunks)", low=0)
+
+
+class SeedCarry(struct.PyTreeNode):
+    """Everything that changes during training, for one seed."""
+
+    algo_state: Any
+    train_key: jax.Array
+    eval_key: jax.Array
+    iteration: jax.Array  # iterations done
+    train_episodes: jax.Array
+    train_steps: jax.Array
+    eval_episodes: jax.Array
+    hit: jax.Array  # a training episode reached the first-hit threshold
+    solved: jax.Array
+    diverged: jax.Array
+    diverged_iteration: jax.Array
+
+
+def _all_finite(tree: Any) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+
+
+class Trainer:
+    """Builds the algorithm and the compiled chunk for one `RunConfig` + algorithm config."""
+
+    def __init__(self, run: RunConfig, algo_config: Any):
+        self.run = validate(run)
+        self.algo_config = algo_config
+        self.entry = get_entry(run.algo)
+        self.env, self.env_params, self.spec = make_env(run.env_id)
+        self.algorithm = self.entry.build(algo_config, self.env, self.env_params, self.spec.horizon)
+        per_iteration = self.algorithm.episodes_per_iteration
+        if run.max_episodes < per_iteration:
+            raise EvoacError(
+                f"max_episodes={run.max_episodes} is below one iteration of {run.algo} "
+                f"({per_iteration} episodes); use at least {per_iteration}"
+            )
+        self.episodes_per_iteration = per_iteration
+        self.total_iterations = run.max_episodes // per_iteration
+        self.iterations_per_block = max(1, math.ceil(run.eval_every / per_iteration))
+        self.total_blocks = math.ceil(self.total_iterations / self.iterations_per_block)
+        self.chunk_blocks = run.chunk_blocks or max(1, math.ceil(self.total_blocks / 20))
+        self.seeds = list(range(run.seed, run.seed + run.num_seeds))
+        self._chunk_fn = jax.jit(self._chunk, donate_argnums=0)
+
+    # ---- pure, compiled part -------------------------------------------------------------
+    def init_carry(self, seed: jax.Array) -> SeedCarry:
+        init_key, train_key, eval_key = jax.random.split(jax.random.PRNGKey(seed), 3)
+        zero = jnp.int32(0)
+        return SeedCarry(
+            algo_state=self.algorithm.init(init_key),
+            train_key=train_key,
+            eval_key=eval_key,
+            iteration=zero,
+            train_episodes=zero,
+            train_steps=zero,
+            eval_episodes=zero,
+            hit=jnp.bool_(False),
+            solved=jnp.bool_(False),
+            diverged=jnp.bool_(False),
+            diverged_iteration=jnp.int32(-1),
+        )
+
+    def _training(self, carry: SeedCarry) -> jax.Array:
+        stopped = carry.diverged | (carry.solved & carry.hit & self.run.early_stop)
+        return ~stopped & (carry.iteration < self.total_iterations)
+
+    def _iteration(self, carry: SeedCarry, _) -> tuple[SeedCarry, dict]:
+        key = jax.random.fold_in(carry.train_key, carry.iteration)
+        new_state, metrics = self.algorithm.step(carry.algo_state, key)
+        active = self._training(carry)
+        # Policy parameters and losses; other state (e.g. a parent fitness of -inf) may be infinite.
+        finite = _all_finite(self.algorithm.policy_params(new_state)) & _all_finite(metrics)
+        keep = active & finite
+        algo_state = jax.tree.map(lambda new, old: jnp.where(keep, new, old), new_state, carry.algo_state)
+        diverging = active & ~finite
+        episodes = jnp.where(active, metrics["train/episodes"], 0)
+        steps = jnp.where(active, metrics["train/steps"], 0)
+        carry = carry.replace(
+            algo_state=algo_state,
+            iteration=carry.iteration + active,
+            train_episodes=carry.train_episodes + episodes,
+            train_steps=carry.train_steps + steps,
+            hit=carry.hit | (active & (metrics["train/return_max"] >= self.spec.threshold)),
+            diverged=carry.diverged | diverging,
+            diverged_iteration=jnp.where(diverging, carry.iteration, carry.diverged_iteration),
+        )
+        record = {
+            "active": active,
+            "iteration": carry.iteration,
+            "train_episodes": carry.train_episodes,
+            "train_steps": carry.train_steps,
+            "return_mean": metrics["train/return_mean"],
+            "return_max": metrics["train/return_max"],
+        }
+        return carry, record
+
+    def evaluate(self, actor_params: Any, key: jax.Array) -> jax.Array:
+        """Mean return of the current policy over `eval_episodes` episodes."""
+        actor = self.algorithm.actor
+        greedy = self.run.eval_greedy
+
+        def policy(obs, k):
+            return networks.act(actor, actor_params, obs, k, greedy=greedy)
+
+        returns, _ = episode_returns(
+            self.env, self.env_params, policy, key, self.spec.horizon, self.run.eval_episodes
+        )
+        return returns.mean()
+
+    def _block(self, carry: SeedCarry, block: jax.Array) -> tuple[SeedCarry, dict]:
+        was_training = self._training(carry)
+        carry, records = jax.lax.scan(self._iteration, carry, None, self.iterations_per_block)
+        eval_return = self.evaluate(
+            self.algorithm.policy_params(carry.algo_state), jax.random.fold_in(carry.eval_key, block)
+        )
+        evaluated = was_training & ~carry.diverged
+        eval_return = jnp.where(evaluated, eval_return, jnp.nan)
+        carry = carry.replace(
+            eval_episodes=carry.eval_episodes + evaluated * self.run.eval_episodes,
+            solved=carry.solved | (evaluated & (eval_return >= self.spec.solve_score)),
+        )
+        return carry, {"iterations": records, "eval_return": eval_return, "evaluated": evaluated}
+
+    def _chunk(self, carries: SeedCarry, first_block: jax.Array) -> tuple[SeedCarry, dict]:
+        def body(carries, offset):
+            block = first_block + offset
+            any_training = jnp.any(jax.vmap(self._training)(carries)) & (block < self.total_blocks)
+            run_block = lambda c: jax.vmap(self._block, in_axes=(0, None))(c, block)  # noqa: E731
+            out_shape = jax.eval_shape(run_block, carries)[1]
+            skip_block = lambda c: (  # noqa: E731
+                c,
+                jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape),
+            )
+            return jax.lax.cond(any_training, run_block, skip_block, carries)
+
+        return jax.lax.scan(body, carries, jnp.arange(self.chunk_blocks))
+
+    # ---- host side -------------------------------------------------------------------------
+    def initial_carries(self) -> SeedCarry:
+        return jax.jit(jax.vmap(self.init_carry))(jnp.asarray(self.seeds, dtype=jnp.uint32))
+
+    def compile(self, carries: SeedCarry) -> tuple[Any, float]:
+        start = time.perf_counter()
+        compiled = self._chunk_fn.lower(carries, jnp.int32(0)).compile()
+        return compiled, time.perf_counter() - start
+
+
+@dataclass
+class History:
+    """Host-side record of a run: per-seed rows of iterations and evaluations."""
+
+    rows: list[dict] = dataclasses.field(default_factory=list)
+    first_hit: dict[int, int | None] = dataclasses.field(default_factory=dict)
+    first_hit_iteration: dict[int, int | None] = dataclasses.field(default_factory=dict)
+    solved: dict[int, int | None] = dataclasses.field(default_factory=dict)
+    final_eval: dict[int, float | None] = dataclasses.field(default_factory=dict)
+
+    def add_chunk(self, seeds: list[int], out: dict, threshold: float) -> None:
+        """Append the records of one chunk (arrays `[blocks, seeds, ...]`)."""
+        its = jax.tree.map(np.asarray, out["iterations"])
+        evaluated = np.asarray(out["evaluated"])
+        eval_return = np.asarray(out["eval_return"])
+        num_blocks, _, per_block = its["active"].shape
+        for b in range(num_blocks):
+            for s, seed in enumerate(seeds):
+                last_row = None
+                for j in range(per_block):
+                    if not its["active"][b, s, j]:
+                        continue
+                    row = {
+                        "seed": seed,
+                        "iteration": int(its["iteration"][b, s, j]),
+                        "train_episodes": int(its["train_episodes"][b, s, j]),
+                        "train_steps": int(its["train_steps"][b, s, j]),
+                        "return_mean": float(its["return_mean"][b, s, j]),
+                        "return_max": float(its["return_max"][b, s, j]),
+                        "eval_return_mean": None,
+                    }
+                    self.rows.append(row)
+                    last_row = row
+                    if self.first_hit.get(seed) is None and row["return_max"] >= threshold:
+                        self.first_hit[seed] = row["train_episodes"]
+                        self.first_hit_iteration[seed] = row["iteration"]
+                if evaluated[b, s] and last_row is not None:
+                    value = float(eval_return[b, s])
+                    last_row["eval_return_mean"] = value
+                    self.final_eval[seed] = value
+
+    def mark_solved(self, seed: int, solve_score: float) -> None:
+        for row in self.rows:
+            if row["seed"] == seed and row["eval_return_mean"] is not None:
+                if row["eval_return_mean"] >= solve_score:
+                    self.solved[seed] = row["train_episodes"]
+                    return
+
+
+def _atomic_write(path: Path, data: bytes | str) -> None:
+    """Write to a temporary file in the same directory, then rename over `path`."""
+    mode = "wb" if isinstance(data, bytes) else "w"
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, mode) as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; results are for sharing
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def versions() -> dict[str, str]:
+    found = {}
+    for package in ("evoac", "jax", "jaxlib", "gymnax", "optax", "flax", "evosax"):
+        try:
+            found[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            found[package] = "unknown"
+    return found
+
+
+CURVE_COLUMNS = (
+    "seed", "iteration", "train_episodes", "train_steps", "return_mean", "return_max",
+    "eval_return_mean",
+)
+
+
+def curves_csv(rows: list[dict], columns: tuple[str, ...] = CURVE_COLUMNS) -> str:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    for row in sorted(rows, key=lambda r: (r["seed"], r["iteration"])):
+        writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in columns})
+    return buffer.getvalue()
+
+
+def prepare_out_dir(out: Path) -> Path:
+    """Create `out` (and parents) or raise a one-line error if it cannot be written."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".probe", delete=True)
+        probe.close()
+    except OSError as err:
+        raise EvoacError(f"--out {str(out)!r} is not writable: {err.strerror or err}") from None
+    return out
+
+
+def config_record(run: RunConfig, algo_config: Any) -> dict:
+    return {
+        "run": to_dict(run),
+        "algo_config": to_dict(algo_config),
+        "versions": versions(),
+    }
+
+
+def build_summary(
+    trainer: Trainer, carries: SeedCarry, history: History, wall: float, compile_s: float
+) -> dict:
+    spec: EnvSpec = trainer.spec
+    host = jax.tree.map(np.asarray, carries)
+    per_seed = []
+    for s, seed in enumerate(trainer.seeds):
+        history.mark_solved(seed, spec.solve_score)
+        if host.diverged[s]:
+            status = "diverged"
+        elif history.solved.get(seed) is not None:
+            status = "solved"
+        else:
+            status = "budget"
+        per_seed.append(
+            {
+                "seed": seed,
+                "first_hit_episodes": history.first_hit.get(seed),
+                "first_hit_iteration": history.first_hit_iteration.get(seed),
+                "solved_episodes": history.solved.get(seed),
+                "final_eval_return": history.final_eval.get(seed),
+                "train_episodes": int(host.train_episodes[s]),
+                "train_steps": int(host.train_steps[s]),
+                "eval_episodes": int(host.eval_episodes[s]),
+                "iterations": int(host.iteration[s]),
+                "status": status,
+                "diverged_iteration": int(host.diverged_iteration[s]) if host.diverged[s] else None,
+            }
+        )
+    first_hits = [p["first_hit_episodes"] for p in per_seed]
+    solves = [p["solved_episodes"] for p in per_seed]
+    steps_total = int(sum(p["train_steps"] for p in per_seed))
+    train_wall = max(wall - compile_s, 1e-9)
+    return {
+        "algo": trainer.run.algo,
+        "env": trainer.run.env_id,
+        "preset": trainer.run.preset,
+        "seeds": trainer.seeds,
+        "threshold": spec.threshold,
+        "solve_score": spec.solve_score,
+        "max_episodes": trainer.run.max_episodes,
+        "episodes_per_iteration": trainer.episodes_per_iteration,
+        "per_seed": per_seed,
+        "aggregate": {
+            "first_hit_episodes": analysis.describe(first_hits),
+            "first_hit_iteration": analysis.describe([p["first_hit_iteration"] for p in per_seed]),
+            "first_hit_rate": analysis.rate(first_hits),
+            "solved_episodes": analysis.describe(solves),
+            "solved_rate": analysis.rate(solves),
+            "diverged": int(sum(p["status"] == "diverged" for p in per_seed)),
+        },
+        "wall_time_s": wall,
+        "compile_time_s": compile_s,
+        "train_steps_total": steps_total,
+        "eval_episodes_total": int(sum(p["eval_episodes"] for p in per_seed)),
+        "steps_per_s": steps_total / train_wall,
+    }
+
+
+def save_results(out: Path, trainer: Trainer, carries: SeedCarry, history: History, summary: dict) -> None:
+    policy = jax.vmap(trainer.algorithm.policy_params)(carries.algo_state)
+    _atomic_write(out / "policy_params.msgpack", serialization.to_bytes(jax.device_get(policy)))
+    _atomic_write(out / "curves.csv", curves_csv(history.rows))
+    _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
+
+
+def train(
+    run: RunConfig,
+    algo_config: Any | None = None,
+    out: Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Train `run.num_seeds` seeds; write the results into `out` if given; return the summary."""
+    start = time.perf_counter()
+    if algo_config is None:
+        algo_config = build_config(run.algo, run.preset)
+    trainer = Trainer(run, algo_config)
+    if out is not None:
+        out = prepare_out_dir(Path(out))
+        _atomic_write(out / "config.json", json.dumps(config_record(run, algo_config), indent=2))
+    carries = trainer.initial_carries()
+    compiled, compile_s = trainer.compile(carries)
+    history = History()
+    with _progress(progress, trainer) as bar:
+        for first_block in range(0, trainer.total_blocks, trainer.chunk_blocks):
+            carries, out_chunk = compiled(carries, jnp.int32(first_block))
+            history.add_chunk(trainer.seeds, out_chunk, trainer.spec.threshold)
+            bar.update(trainer, carries, history)
+            still_training = np.asarray(jax.vmap(trainer._training)(carries))
+            if not still_training.any():
+                break
+    wall = time.perf_counter() - start
+    summary = build_summary(trainer, carries, history, wall, compile_s)
+    if out is not None:
+        save_results(out, trainer, carries, history, summary)
+    return summary
+
+
+class _progress:
+    """A rich progress bar over training episodes (a no-op when disabled)."""
+
+    def __init__(self, enabled: bool, trainer: Trainer):
+        self.enabled = enabled
+        self.total = trainer.run.max_episodes * trainer.run.num_seeds
+        self.label = f"{trainer.run.algo} {trainer.run.env_id}"
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.progress = Progress(
+                TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), TextColumn("{task.fields[stats]}")
+            )
+            self.progress.start()
+            self.task = self.progress.add_task(self.label, total=self.total, stats="compiling")
+        return self
+
+    def update(self, trainer: Trainer, carries: SeedCarry, history: History) -> None:
+        if not self.enabled:
+            return
+        episodes = np.asarray(carries.train_episodes)
+        solved = int(np.asarray(carries.solved).sum())
+        diverged = int(np.asarray(carries.diverged).sum())
+        latest: dict[int, dict] = {}
+        for row in history.rows[-len(trainer.seeds) * trainer.iterations_per_block * 2 :]:
+            latest[row["seed"]] = row
+        returns = [r["return_mean"] for r in latest.values()] or [float("nan")]
+        maxima = [r["return_max"] for r in latest.values()] or [float("nan")]
+        hits = sum(v is not None for v in history.first_hit.values())
+        n = len(trainer.seeds)
+        stats = (
+            f"it {int(np.asarray(carries.iteration).max())} · eps {int(episodes.mean())}/seed · "
+            f"return mean {np.mean(returns):.1f} max {np.max(maxima):.0f} · "
+            f"hit {hits}/{n} · solved {solved}/{n}" + (f" · diverged {diverged}" if diverged else "")
+        )
+        # Seeds that stopped early count as done for the bar.
+        done = np.where(~np.asarray(jax.vmap(trainer._training)(carries)), trainer.run.max_episodes, episodes)
+        self.progress.update(self.task, completed=int(done.sum()), stats=stats)
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self.progress.stop()
+        return False
