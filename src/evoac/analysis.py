@@ -6,10 +6,16 @@ over the seeds that did reach it, and the rate says how many those were.
 
 from __future__ import annotations
 
+import csv
+import json
 from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from scipy import stats
+
+from evoac.envs import EvoacError
 
 
 def iqm(values: Sequence[float]) -> float:
@@ -56,3 +62,94 @@ def describe(values: Sequence[float | None]) -> dict:
 def rate(values: Sequence[float | None]) -> float:
     """Fraction of entries that are not None."""
     return float(np.mean([v is not None for v in values])) if len(values) else 0.0
+
+
+def episodes_or_inf(values: Sequence[float | None]) -> np.ndarray:
+    """Episode counts with 'never' as +inf, so rank statistics treat it as the worst."""
+    return np.array([np.inf if v is None else float(v) for v in values])
+
+
+def probability_of_improvement(
+    x: Sequence[float | None], y: Sequence[float | None], seed: int = 0
+) -> dict:
+    """P(a seed of X needs fewer episodes than a seed of Y), ties counting half.
+
+    'Never' counts as infinitely many episodes. Returns the estimate, its 95% percentile
+    bootstrap CI over seeds (scipy), and the two-sided Mann-Whitney U p-value.
+    """
+    a, b = episodes_or_inf(x), episodes_or_inf(y)
+    if a.size == 0 or b.size == 0:
+        return {"p_improvement": None, "ci95": [None, None], "p_value": None}
+
+    def statistic(u, v, axis=-1):
+        less = (u[..., :, None] < v[..., None, :]).mean(axis=(-2, -1))
+        ties = (u[..., :, None] == v[..., None, :]).mean(axis=(-2, -1))
+        return less + 0.5 * ties
+
+    estimate = float(statistic(a, b))
+    if a.size < 2 or b.size < 2 or (np.all(a == a[0]) and np.all(b == b[0])):
+        ci = [estimate, estimate]
+    else:
+        result = stats.bootstrap(
+            (a, b), statistic, n_resamples=1000, method="percentile", vectorized=True,
+            rng=np.random.default_rng(seed),
+        )
+        ci = [float(result.confidence_interval.low), float(result.confidence_interval.high)]
+    if np.all(np.isinf(a)) and np.all(np.isinf(b)):
+        p_value = 1.0
+    else:
+        p_value = float(stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)
+    return {"p_improvement": estimate, "ci95": ci, "p_value": p_value}
+
+
+def mean_ci_band(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-column mean and a 95% t-interval over rows (seeds), ignoring NaN."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.nanmean(matrix, axis=0)
+        n = np.sum(~np.isnan(matrix), axis=0)
+        sem = np.nanstd(matrix, axis=0, ddof=1) / np.sqrt(n)
+        half = stats.t.ppf(0.975, np.maximum(n - 1, 1)) * np.nan_to_num(sem)
+    return mean, mean - half, mean + half
+
+
+@dataclass
+class RunResults:
+    """A results directory as loaded from its files."""
+
+    path: Path
+    summary: dict
+    config: dict
+    iterations: np.ndarray  # [iterations], 1-based
+    curves: dict[str, np.ndarray] = field(default_factory=dict)  # column -> [seeds, iterations]
+
+    @property
+    def algo(self) -> str:
+        return self.summary["algo"]
+
+    @property
+    def episodes_axis(self) -> np.ndarray:
+        """Cumulative training episodes at the end of each iteration (the same for every seed)."""
+        return self.iterations * self.summary["episodes_per_iteration"]
+
+
+def load_run(run_dir: str | Path) -> RunResults:
+    """Read `summary.json`, `config.json` and `curves.csv` of a finished run."""
+    path = Path(run_dir)
+    try:
+        summary = json.loads((path / "summary.json").read_text())
+        config = json.loads((path / "config.json").read_text())
+        with open(path / "curves.csv", newline="") as handle:
+            rows = list(csv.DictReader(handle))
+    except (OSError, json.JSONDecodeError) as err:
+        raise EvoacError(f"{str(path)!r} is not a finished evoac run: {err}") from None
+    seeds = summary["seeds"]
+    seed_index = {seed: i for i, seed in enumerate(seeds)}
+    last = max((int(r["iteration"]) for r in rows), default=0)
+    columns = [c for c in (rows[0].keys() if rows else []) if c not in ("seed", "iteration")]
+    curves = {c: np.full((len(seeds), last), np.nan) for c in columns}
+    for row in rows:
+        s, it = seed_index[int(row["seed"])], int(row["iteration"]) - 1
+        for c in columns:
+            if row[c] != "":
+                curves[c][s, it] = float(row[c])
+    return RunResults(path, summary, config, np.arange(1, last + 1), curves)

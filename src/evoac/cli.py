@@ -108,6 +108,54 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"results: {out}")
 
 
+@app.command()
+def reproduce(
+    env: Annotated[str, typer.Option("--env", help="environment id")] = "CartPole-v0",
+    seeds: Annotated[int, typer.Option(help="seeds per algorithm")] = 100,
+    out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/reproduce"),
+    preset: Annotated[str, typer.Option(help="preset of every algorithm: paper or tuned")] = "paper",
+    algos: Annotated[
+        str, typer.Option(help="comma-separated algorithms")
+    ] = "a2c,es,es-best,vanilla-ea2c,ea2c",
+    max_episodes: Annotated[
+        int | None, typer.Option(help="budget per seed [each algorithm's default]")
+    ] = None,
+    quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
+) -> None:
+    """Train the paper's five systems and write tables, comparisons and figures."""
+    from evoac.reproduce import reproduce as run_reproduce
+
+    if seeds < 1:
+        raise EvoacError(f"--seeds {seeds} is not allowed; expected >= 1")
+    if max_episodes is not None and max_episodes < 1:
+        raise EvoacError(f"--max-episodes {max_episodes} is not allowed; expected >= 1")
+    names = [a.strip() for a in algos.split(",") if a.strip()]
+    paths = run_reproduce(env, seeds, out, preset, names, max_episodes, progress=not quiet)
+    print((out / "table.md").read_text())
+    print(f"figures and tables: {out} ({len(paths)} files)")
+
+
+@app.command()
+def plot(
+    run_dirs: Annotated[list[Path], typer.Argument(help="results directories (or a reproduce directory)")],
+    out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/plots"),
+) -> None:
+    """Redraw tables and figures from results files, without training."""
+    import json
+
+    from evoac.reproduce import report
+
+    expanded: list[Path] = []
+    for run_dir in run_dirs:
+        manifest = run_dir / "reproduce.json"
+        if manifest.is_file():
+            expanded += [run_dir / p for p in json.loads(manifest.read_text())["runs"]]
+        else:
+            expanded.append(run_dir)
+    paths = report(expanded, out)
+    print(f"wrote {len(paths)} files to {out}")
+
+
 @app.command("list")
 def list_all() -> None:
     """List algorithms, environments, presets and ES strategies."""

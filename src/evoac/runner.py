@@ -386,7 +386,7 @@ def train(
     run: RunConfig,
     algo_config: Any | None = None,
     out: Path | None = None,
-    progress: bool = True,
+    progress: Any = True,
 ) -> dict:
     """Train `run.num_seeds` seeds; write the results into `out` if given; return the summary."""
     start = time.perf_counter()
@@ -415,21 +415,25 @@ def train(
 
 
 class _progress:
-    """A rich progress bar over training episodes (a no-op when disabled)."""
+    """A rich progress bar over training episodes (a no-op when disabled).
 
-    def __init__(self, enabled: bool, trainer: Trainer):
-        self.enabled = enabled
+    `enabled` may be a running `rich.progress.Progress`, to which this run adds its own task
+    (how `reproduce` shows one bar per algorithm under the bar of the whole experiment).
+    """
+
+    def __init__(self, enabled: Any, trainer: Trainer):
+        self.enabled = bool(enabled)
+        self.shared = enabled if hasattr(enabled, "add_task") else None
         self.total = trainer.run.max_episodes * trainer.run.num_seeds
         self.label = f"{trainer.run.algo} {trainer.run.env_id}"
 
     def __enter__(self):
-        if self.enabled:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-            self.progress = Progress(
-                TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), TextColumn("{task.fields[stats]}")
-            )
+        if self.shared is not None:
+            self.progress = self.shared
+        elif self.enabled:
+            self.progress = make_progress()
             self.progress.start()
+        if self.enabled:
             self.task = self.progress.add_task(self.label, total=self.total, stats="compiling")
         return self
 
@@ -456,6 +460,18 @@ class _progress:
         self.progress.update(self.task, completed=int(done.sum()), stats=stats)
 
     def __exit__(self, *exc):
-        if self.enabled:
+        if self.shared is None and self.enabled:
             self.progress.stop()
         return False
+
+
+def make_progress() -> Any:
+    """The rich progress display used by every evoac command."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[stats]}"),
+    )
