@@ -1,4 +1,4 @@
-"""Command-line interface: `evoac train | list` (and the commands other modules add)."""
+"""Command-line interface: `evoac train | eval | render | list` and the commands others add."""
 
 from __future__ import annotations
 
@@ -11,8 +11,10 @@ import typer
 
 try:
     from click import exceptions as click_errors
+    from click.exceptions import Abort, Exit
 except ImportError:  # recent typer vendors click instead of depending on it
     from typer._click import exceptions as click_errors
+    from typer.exceptions import Abort, Exit
 
 from evoac.config import field_help, parse_set_args
 from evoac.envs import ENV_SPECS, EvoacError
@@ -45,7 +47,10 @@ app = typer.Typer(
 
 @app.command(epilog=_config_fields_help(), context_settings={"max_content_width": 110})
 def train(
-    algo: Annotated[str, typer.Argument(help="algorithm name (see `evoac list`)")],
+    ctx: typer.Context,
+    algo: Annotated[
+        str | None, typer.Argument(help="algorithm name (see `evoac list`); not with --resume")
+    ] = None,
     env: Annotated[str, typer.Option("--env", help="environment id")] = "CartPole-v0",
     seed: Annotated[int, typer.Option(help="first seed; seeds are SEED..SEED+SEEDS-1")] = 0,
     seeds: Annotated[int, typer.Option(help="number of seeds trained at once")] = 10,
@@ -57,19 +62,50 @@ def train(
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="override a config field: field=value")
     ] = None,
+    strategy: Annotated[
+        str | None, typer.Option(help="ES strategy, same as --set strategy=NAME (see `evoac list`)")
+    ] = None,
     eval_every: Annotated[int, typer.Option(help="training episodes between evaluations")] = 50,
     eval_episodes: Annotated[int, typer.Option(help="episodes per evaluation")] = 100,
     early_stop: Annotated[
         bool, typer.Option(help="a seed stops once it is solved and has hit the threshold")
     ] = True,
+    chunk_blocks: Annotated[
+        int,
+        typer.Option(help="evaluation blocks per compiled chunk; checkpoint after each [~20]"),
+    ] = 0,
+    resume: Annotated[
+        Path | None,
+        typer.Option(
+            metavar="DIR", help="continue the run in DIR (killed or not); settings from its config"
+        ),
+    ] = None,
+    overwrite: Annotated[bool, typer.Option(help="replace the run already in --out")] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
 ) -> None:
-    """Train SEEDS seeds of ALGO at once and write the results directory."""
+    """Train SEEDS seeds of ALGO at once and write the results directory.
+
+    The run checkpoints after every chunk; `evoac train --resume DIR` continues it after a
+    crash or kill and ends with exactly the results of an uninterrupted run.
+    """
     from evoac.runner import RunConfig
     from evoac.runner import train as run_training
 
+    if resume is not None:
+        _resume(ctx, resume, quiet)
+        return
+    if algo is None:
+        raise EvoacError("missing ALGO: name an algorithm (see `evoac list`) or give --resume DIR")
     entry = get_entry(algo)
-    config = build_config(algo, preset, parse_set_args(set_ or []))
+    overrides = parse_set_args(set_ or [])
+    if strategy is not None:
+        if algo not in _strategy_algorithms():
+            raise EvoacError(
+                f"{algo} has no ES strategy; --strategy applies to "
+                f"{', '.join(_strategy_algorithms())}"
+            )
+        overrides["strategy"] = strategy
+    config = build_config(algo, preset, overrides)
     run = RunConfig(
         algo=algo,
         env_id=env,
@@ -80,11 +116,53 @@ def train(
         eval_every=eval_every,
         eval_episodes=eval_episodes,
         early_stop=early_stop,
+        chunk_blocks=chunk_blocks,
     )
     if out is None:
         out = Path("runs") / f"{algo}-{env}-{datetime.now():%Y%m%d-%H%M%S}"
-    summary = run_training(run, config, out=out, progress=not quiet)
+    summary = run_training(run, config, out=out, progress=not quiet, overwrite=overwrite)
     _print_summary(summary, out)
+
+
+def _resume(ctx: typer.Context, run_dir: Path, quiet: bool) -> None:
+    """`evoac train --resume DIR`: the settings come from DIR, so no others may be given."""
+    from evoac.runner import inspect_run, versions
+    from evoac.runner import resume as resume_run
+
+    given = [
+        param.opts[0] if param.param_type_name == "option" else (param.name or "").upper()
+        for param in ctx.command.params
+        if param.name not in ("resume", "quiet")
+        and ctx.get_parameter_source(param.name).name != "DEFAULT"
+    ]
+    if given:
+        raise EvoacError(
+            f"--resume takes every setting from {str(run_dir / 'config.json')!r}; "
+            f"drop {', '.join(given)} (allowed with it: --quiet)"
+        )
+    status = inspect_run(run_dir)
+    if status.finished:
+        print(f"{run_dir}: the run is already finished; nothing to do")
+        _print_summary(status.summary, run_dir)
+        return
+    if status.next_block is None:
+        print(f"resuming {run_dir}: no checkpoint yet, so training starts from the beginning")
+    else:
+        print(
+            f"resuming {run_dir} from its checkpoint "
+            f"(evaluation block {status.next_block} of {status.total_blocks})"
+        )
+    recorded = status.record.get("versions", {})
+    now = versions()
+    changed = [f"{k} {v} -> {now[k]}" for k, v in recorded.items() if now.get(k, v) != v]
+    if changed:
+        print(
+            f"warning: package versions changed ({', '.join(changed)}); the resumed part may "
+            "differ in the last digits from an uninterrupted run",
+            file=sys.stderr,
+        )
+    summary = resume_run(run_dir, progress=not quiet)
+    _print_summary(summary, run_dir)
 
 
 def _print_summary(summary: dict, out: Path) -> None:
@@ -105,6 +183,17 @@ def _print_summary(summary: dict, out: Path) -> None:
         f"solved {fmt(sv)} episodes ({agg['solved_rate']:.0%}); "
         f"{summary['wall_time_s']:.1f} s wall, {summary['steps_per_s']:.0f} env steps/s"
     )
+    diverged = [p for p in summary["per_seed"] if p["status"] == "diverged"]
+    if diverged:
+        shown = ", ".join(
+            f"{p['seed']} at iteration {p['diverged_iteration']}" for p in diverged[:5]
+        )
+        more = f" and {len(diverged) - 5} more" if len(diverged) > 5 else ""
+        others = "; the others trained on" if len(diverged) < n else ""
+        print(
+            f"diverged: {len(diverged)} of {n} seeds (seed {shown}{more}), each frozen at its "
+            f"last finite parameters{others}"
+        )
     print(f"results: {out}")
 
 
@@ -156,6 +245,15 @@ def plot(
     print(f"wrote {len(paths)} files to {out}")
 
 
+def _strategy_algorithms() -> list[str]:
+    """The algorithms whose config has a `strategy` field."""
+    return [
+        name
+        for name, entry in ALGORITHMS.items()
+        if "strategy" in {name for name, _, _ in field_help(entry.config_cls)}
+    ]
+
+
 @app.command("list")
 def list_all() -> None:
     """List algorithms, environments, presets and ES strategies."""
@@ -172,15 +270,59 @@ def list_all() -> None:
     for name, entry in ALGORITHMS.items():
         for preset in entry.presets:
             print(f"  {name} --preset {preset:<10} {entry.preset_descriptions.get(preset, '')}")
-    print("strategies (--set strategy=NAME):")
+    print(f"strategies (--strategy NAME, for {', '.join(_strategy_algorithms())}):")
     for name, text in STRATEGY_DESCRIPTIONS.items():
-        print(f"  {name:<14} {text}")
+        print(f"  {name:<20} {text}")
+
+
+@app.command("eval")
+def eval_run(
+    run_dir: Annotated[Path, typer.Argument(help="results directory of `evoac train`")],
+    episodes: Annotated[int, typer.Option(help="episodes per seed")] = 100,
+    backend: Annotated[
+        str, typer.Option(help="gymnasium (the real Gymnasium env of the same id) or gymnax")
+    ] = "gymnasium",
+    stochastic: Annotated[bool, typer.Option(help="sample actions instead of the argmax")] = False,
+    eval_seed: Annotated[int, typer.Option(help="seed of the evaluation episodes")] = 0,
+) -> None:
+    """Score every seed's final policy; print the returns and write RUN_DIR/eval.json."""
+    from evoac.interop import evaluate_run, format_evaluation
+
+    result = evaluate_run(
+        run_dir, episodes=episodes, backend=backend, stochastic=stochastic, eval_seed=eval_seed
+    )
+    print(format_evaluation(result))
+    print(f"written: {run_dir / 'eval.json'}")
+
+
+@app.command()
+def render(
+    run_dir: Annotated[Path, typer.Argument(help="results directory of `evoac train`")],
+    out: Annotated[Path, typer.Option(help="GIF file to write")],
+    seed: Annotated[int | None, typer.Option(help="which seed's policy [the run's first]")] = None,
+    episode_seed: Annotated[int, typer.Option(help="seed of the episode's start state")] = 0,
+    stochastic: Annotated[bool, typer.Option(help="sample actions instead of the argmax")] = False,
+    fps: Annotated[int, typer.Option(help="frames per second of the GIF")] = 30,
+) -> None:
+    """Record one episode of a trained policy in Gymnasium (rgb_array) as a GIF.
+
+    Needs the `render` extra: pip install 'evoac[render]'.
+    """
+    from evoac.interop import render_episode
+
+    info = render_episode(
+        run_dir, out, seed=seed, episode_seed=episode_seed, stochastic=stochastic, fps=fps
+    )
+    print(
+        f"{info['env']} seed {info['seed']}: return {info['return']:g} in {info['steps']} steps; "
+        f"{info['frames']} frames written to {info['path']}"
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point: bad input gives one line on stderr and exit code 2, never a traceback."""
     try:
-        app(args=argv, standalone_mode=False)
+        code = app(args=argv, standalone_mode=False)
     except EvoacError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
@@ -189,11 +331,16 @@ def main(argv: list[str] | None = None) -> None:
     except click_errors.UsageError as err:
         print(f"error: {err.format_message()}", file=sys.stderr)
         sys.exit(2)
-    except click_errors.Exit as err:
+    except Exit as err:
         sys.exit(err.exit_code)
-    except click_errors.Abort:
+    except Abort:
         print("aborted", file=sys.stderr)
         sys.exit(130)
+    # Without standalone mode, typer returns exit codes (Ctrl-C: 130) instead of exiting.
+    if isinstance(code, int) and not isinstance(code, bool) and code:
+        if code == 130:
+            print("interrupted; continue training with evoac train --resume DIR", file=sys.stderr)
+        sys.exit(code)
 
 
 if __name__ == "__main__":

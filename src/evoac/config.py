@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from typing import Any
@@ -36,9 +37,7 @@ def option(
 
 def field_help(config_cls: type) -> list[tuple[str, str, Any]]:
     """`(name, help, default)` for every field of a config class."""
-    return [
-        (f.name, f.metadata.get("help", ""), f.default) for f in dataclasses.fields(config_cls)
-    ]
+    return [(f.name, f.metadata.get("help", ""), f.default) for f in dataclasses.fields(config_cls)]
 
 
 def _allowed(meta: dict) -> str:
@@ -63,14 +62,55 @@ def _check_value(name: str, value: Any, meta: dict) -> None:
         low, high = meta.get("low"), meta.get("high")
         too_low = low is not None and (v <= low if meta.get("low_open") else v < low)
         too_high = high is not None and v > high
-        if too_low or too_high or v != v:
-            raise EvoacError(f"{name}={v!r} is out of range; expected {_allowed(meta)}")
+        if too_low or too_high or not math.isfinite(v):
+            allowed = _allowed(meta) or "a finite number"
+            raise EvoacError(f"{name}={v!r} is out of range; expected {allowed}")
+
+
+def _matches(value: Any, hint: Any) -> bool:
+    """Whether `value` has the declared type `hint` (ints are accepted for floats)."""
+    origin = typing.get_origin(hint)
+    if hint is Any:
+        return True
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if hint is type(None):
+        return value is None
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_matches(v, args[0]) for v in value)
+        return len(args) == len(value) and all(map(_matches, value, args))
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, arg) for arg in typing.get_args(hint))
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return isinstance(value, hint)
+    return True  # a type this checker does not know: accept
+
+
+def _type_name(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
 
 
 def validate(config: Any) -> Any:
-    """Check every field of `config` against its declared range and choices; return it."""
+    """Check every field of `config` against its declared type, range and choices; return it."""
+    try:
+        hints = typing.get_type_hints(type(config))
+    except (NameError, TypeError):
+        hints = {}
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
+        hint = hints.get(f.name, Any)
+        if not _matches(value, hint):
+            raise EvoacError(f"{f.name}={value!r} is not a valid {_type_name(hint)}")
         if dataclasses.is_dataclass(value):
             validate(value)
         else:
@@ -150,4 +190,36 @@ def parse_set_args(items: list[str]) -> dict[str, str]:
 
 
 def to_dict(config: Any) -> dict[str, Any]:
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
+    return {
+        k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()
+    }
+
+
+def from_dict(config_cls: type, data: Any) -> Any:
+    """Rebuild a config written by `to_dict` (lists back to tuples, nested configs too).
+
+    Unknown or missing fields and bad values raise a one-line `EvoacError`.
+    """
+    if not isinstance(data, dict):
+        raise EvoacError(f"{config_cls.__name__} must be a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(config_cls)
+    names = {f.name for f in dataclasses.fields(config_cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise EvoacError(
+            f"unknown field {unknown[0]!r} for {config_cls.__name__}; "
+            f"valid fields: {', '.join(sorted(names))}"
+        )
+    values = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = from_dict(hint, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        values[name] = value
+    try:
+        config = config_cls(**values)
+    except TypeError as err:
+        raise EvoacError(f"{config_cls.__name__}: {err}") from None
+    return validate(config)

@@ -13,6 +13,7 @@ from typing import Any, NamedTuple
 import gymnax
 import jax
 import jax.numpy as jnp
+from jax import custom_batching
 
 
 class EvoacError(ValueError):
@@ -36,9 +37,18 @@ class EnvSpec:
 ENV_SPECS: dict[str, EnvSpec] = {
     spec.id: spec
     for spec in (
-        EnvSpec("CartPole-v0", "CartPole-v1", 200, 200.0, 195.0, "CartPole, 200-step limit (the paper's)"),
+        EnvSpec(
+            "CartPole-v0",
+            "CartPole-v1",
+            200,
+            200.0,
+            195.0,
+            "CartPole, 200-step limit (the paper's)",
+        ),
         EnvSpec("CartPole-v1", "CartPole-v1", 500, 500.0, 475.0, "CartPole, 500-step limit"),
-        EnvSpec("MountainCar-v0", "MountainCar-v0", 200, -110.0, -110.0, "MountainCar, sparse reward"),
+        EnvSpec(
+            "MountainCar-v0", "MountainCar-v0", 200, -110.0, -110.0, "MountainCar, sparse reward"
+        ),
         EnvSpec("Acrobot-v1", "Acrobot-v1", 500, -100.0, -100.0, "Acrobot, swing-up"),
     )
 }
@@ -66,7 +76,10 @@ def env_dims(env: Any, env_params: Any) -> tuple[int, int]:
 
 
 class Trajectory(NamedTuple):
-    """One episode padded to the horizon; `valid[t]` is False after the episode ended."""
+    """One episode padded to the horizon; `valid[t]` is False after the episode ended.
+
+    Rows after the end are zero (the reward included), so they add nothing to any sum.
+    """
 
     obs: jax.Array  # [T, obs_dim]
     actions: jax.Array  # [T]
@@ -88,36 +101,133 @@ class Trajectory(NamedTuple):
 PolicyFn = Callable[[jax.Array, jax.Array], jax.Array]
 """`policy(obs, key) -> action` for a single observation."""
 
+STEPS_PER_ITERATION = 4
+"""Environment steps unrolled into one while-loop iteration: fewer loop round trips, at the
+cost of up to this many lock-step steps past the last episode's end."""
 
-def rollout(env: Any, env_params: Any, policy: PolicyFn, key: jax.Array, horizon: int) -> Trajectory:
-    """Run one whole episode of `policy` for a fixed `horizon` of scan steps.
 
-    The environment is stepped without auto-reset; steps after the episode ended are computed
-    (scan has a fixed length) but masked: zero reward, `valid` False, never counted.
+@custom_batching.custom_vmap
+def _any_lane(x: jax.Array) -> jax.Array:
+    """`x` for one episode; under `vmap`, whether it holds in *any* lane (an unbatched value).
+
+    Used only as the loop condition of a rollout: the loop runs while some episode of the
+    batch is still going, and each lane masks the steps after its own end, so every lane's
+    result is exactly what it would be alone. Keeping the condition unbatched keeps the step
+    counter unbatched too: the buffers are written with plain dynamic-update-slices, and JAX
+    adds no per-lane select of the whole loop state at every iteration.
     """
-    reset_key, scan_key = jax.random.split(key)
+    return x
+
+
+@_any_lane.def_vmap
+def _any_lane_vmap(axis_size: int, in_batched: list[bool], x: jax.Array) -> tuple[jax.Array, bool]:
+    (batched,) = in_batched
+    return (jnp.any(x, axis=0) if batched else x), False
+
+
+def _episode_loop(
+    env: Any,
+    env_params: Any,
+    policy: PolicyFn,
+    key: jax.Array,
+    horizon: int,
+    record: Callable[[Any, jax.Array, tuple], Any],
+    init_acc: Any,
+) -> Any:
+    """Step one episode in a `while_loop` that stops when it (under vmap: every lane) ended.
+
+    Step `t` draws the policy key `fold_in(policy_key, t)` and the environment key
+    `fold_in(env_key, t)`, so a lane's episode does not depend on when the loop stops.
+    `record(acc, t, step)` folds each step into the accumulator; `step` is
+    `(obs, action, reward, valid, terminated, truncated, next_obs)` with invalid steps masked.
+    """
+    reset_key, run_key = jax.random.split(key)
+    policy_key, env_key = jax.random.split(run_key)
     obs, state = env.reset_env(reset_key, env_params)
+    k = STEPS_PER_ITERATION
 
-    def body(carry, step_key):
-        obs, state, done = carry
-        policy_key, env_key = jax.random.split(step_key)
-        action = policy(obs, policy_key)
-        next_obs, next_state, reward, terminated, _ = env.step_env(env_key, state, action, env_params)
-        truncated = jnp.logical_and(env.is_truncated(next_state, env_params), ~terminated)
-        valid = ~done
-        record = (obs, action, reward * valid, valid, terminated & valid, truncated & valid, next_obs)
-        now_done = done | terminated | truncated
-        return (next_obs, next_state, now_done), record
+    def one_step(t, obs, state, done, acc):
+        action = policy(obs, jax.random.fold_in(policy_key, t))
+        next_obs, next_state, reward, terminated, _ = env.step_env(
+            jax.random.fold_in(env_key, t), state, action, env_params
+        )
+        truncated = env.is_truncated(next_state, env_params) & ~terminated
+        valid = ~done & (t < horizon)
+        zero = jnp.zeros_like
+        step = (
+            jnp.where(valid, obs, zero(obs)),
+            jnp.where(valid, action, zero(action)),
+            jnp.where(valid, reward, zero(reward)),
+            valid,
+            terminated & valid,
+            truncated & valid,
+            jnp.where(valid, next_obs, zero(next_obs)),
+        )
+        acc = record(acc, t, step)
+        # A finished lane keeps its last state: lock-step work, but no drifting physics.
+        obs = jnp.where(valid, next_obs, obs)
+        state = jax.tree.map(lambda new, old: jnp.where(valid, new, old), next_state, state)
+        done = done | (valid & (terminated | truncated)) | (t + 1 >= horizon)
+        return obs, state, done, acc
 
-    _, records = jax.lax.scan(body, (obs, state, jnp.bool_(False)), jax.random.split(scan_key, horizon))
-    return Trajectory(*records)
+    def cond(carry):
+        t, _, _, done, _ = carry
+        return _any_lane(~done) & (t < horizon)
+
+    def body(carry):
+        t, obs, state, done, acc = carry
+        for i in range(k):
+            obs, state, done, acc = one_step(t + i, obs, state, done, acc)
+        return t + k, obs, state, done, acc
+
+    carry = (jnp.int32(0), obs, state, jnp.bool_(False), init_acc)
+    return jax.lax.while_loop(cond, body, carry)[-1]
+
+
+def rollout(
+    env: Any, env_params: Any, policy: PolicyFn, key: jax.Array, horizon: int
+) -> Trajectory:
+    """Run one whole episode of `policy`, padded to `horizon` steps.
+
+    The environment is stepped without auto-reset; steps after the episode ended are masked:
+    zero everywhere, `valid` False, never counted. The loop stops once the episode (under
+    vmap: every episode of the batch) has ended, so the masked tail costs nothing.
+    """
+    padded = -(-horizon // STEPS_PER_ITERATION) * STEPS_PER_ITERATION
+    obs, state = jax.eval_shape(env.reset_env, key, env_params)
+    action = jax.eval_shape(policy, obs, key)
+    step_out = jax.eval_shape(lambda s, a: env.step_env(key, s, a, env_params), state, action)
+    reward = step_out[2]
+    shapes = (obs, action, reward, jnp.bool_(0), jnp.bool_(0), jnp.bool_(0), obs)
+    buffers = tuple(jnp.zeros((padded, *x.shape), x.dtype) for x in shapes)
+
+    def record(acc, t, step):
+        return tuple(
+            jax.lax.dynamic_update_index_in_dim(buf, x, t, 0)
+            for buf, x in zip(acc, step, strict=True)
+        )
+
+    buffers = _episode_loop(env, env_params, policy, key, horizon, record, buffers)
+    return Trajectory(*(buf[:horizon] for buf in buffers))
 
 
 def episode_returns(
     env: Any, env_params: Any, policy: PolicyFn, key: jax.Array, horizon: int, num_episodes: int
 ) -> tuple[jax.Array, jax.Array]:
-    """Run `num_episodes` independent episodes in parallel; return `(returns, lengths)`."""
-    trajectories = jax.vmap(lambda k: rollout(env, env_params, policy, k, horizon))(
-        jax.random.split(key, num_episodes)
-    )
-    return trajectories.episode_return, trajectories.length
+    """Run `num_episodes` independent episodes in parallel; return `(returns, lengths)`.
+
+    Episode `i` is exactly `rollout(..., jax.random.split(key, num_episodes)[i], horizon)`,
+    without storing its trajectory.
+    """
+
+    def one(k):
+        def record(acc, t, step):
+            ret, length = acc
+            _, _, reward, valid, *_ = step
+            return ret + reward, length + valid
+
+        return _episode_loop(
+            env, env_params, policy, k, horizon, record, (jnp.float32(0.0), jnp.int32(0))
+        )
+
+    return jax.vmap(one)(jax.random.split(key, num_episodes))

@@ -9,7 +9,8 @@ ask / tell with fitness *maximised*:
     strategy.mean(state)                           # the current policy's parameters
     strategy.with_mean(state, mean)                # re-centre (used by vanilla E-A2C)
 
-The paper's two variants are `WeightedES` and `BestES`.
+The paper's two variants are `WeightedES` and `BestES`; every other strategy is an evosax
+distribution-based strategy behind one adapter, `EvosaxES` (see `EVOSAX_STRATEGIES`).
 
 Reading of "normalize this" (the paper is ambiguous): the paper's settings (population 50,
 std 0.1, lr 0.001) are those of the classic NES-on-CartPole recipe, whose update is
@@ -20,12 +21,16 @@ of `sum_i w_i eps_i`.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import optax
+from evosax.algorithms import distribution_based_algorithms
+from evosax.core.optimizer import clipup
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
@@ -59,7 +64,9 @@ class PaperESState(struct.PyTreeNode):
     parent_fitness: jax.Array  # fitness of the current parent (BestES with keep_parent)
 
 
-def gaussian_noise(key: jax.Array, population_size: int, num_dims: int, antithetic: bool) -> jax.Array:
+def gaussian_noise(
+    key: jax.Array, population_size: int, num_dims: int, antithetic: bool
+) -> jax.Array:
     """Standard normal perturbations; antithetic pairs are `eps, -eps`."""
     if not antithetic:
         return jax.random.normal(key, (population_size, num_dims))
@@ -141,9 +148,136 @@ class BestES:
         return state.replace(mean=mean)
 
 
-STRATEGY_DESCRIPTIONS: dict[str, str] = {
-    "paper": "the paper's ES: reward-weighted (selection=weighted) or best candidate (best)",
+OPTIMIZERS: dict[str, Callable[[float], optax.GradientTransformation]] = {
+    "sgd": optax.sgd,
+    "adam": optax.adam,
+    # evosax's default ClipUp for PGPE caps the velocity at twice the learning rate.
+    "clipup": lambda lr: clipup(learning_rate=lr, max_velocity=2 * lr),
 }
+
+
+@dataclass(frozen=True)
+class EvosaxSpec:
+    """How evoac builds one evosax strategy, with defaults tuned on CartPole-v0.
+
+    `std` replaces evosax's initial std of 1.0 (far too wide for a policy network whose
+    weights are about 0.3). `learning_rate`, when given, builds the strategy's optimiser
+    with `OPTIMIZERS[optimizer]`; None keeps evosax's own optimiser, or the strategy has none.
+    """
+
+    evosax_name: str
+    description: str
+    std: float = 0.1
+    learning_rate: float | None = None
+    optimizer: str = "sgd"
+
+
+EVOSAX_STRATEGIES: dict[str, EvosaxSpec] = {
+    "open_es": EvosaxSpec("Open_ES", "OpenAI-ES, antithetic, centred ranks", 0.1, 0.03, "adam"),
+    "cma_es": EvosaxSpec("CMA_ES", "CMA-ES, full covariance", 0.1),
+    "snes": EvosaxSpec("SNES", "separable natural ES, adapts one std per weight", 0.1, 1.0),
+    "pgpe": EvosaxSpec("PGPE", "PGPE, antithetic, ClipUp optimiser", 0.1, 0.03, "clipup"),
+    "sep_cma_es": EvosaxSpec("Sep_CMA_ES", "separable (diagonal) CMA-ES", 0.1),
+    "simple_es": EvosaxSpec("SimpleES", "truncation-selection Gaussian ES", 0.1),
+    "ars": EvosaxSpec(
+        "ARS", "augmented random search, top half of the directions", 0.1, 0.03, "adam"
+    ),
+    "asebo": EvosaxSpec("ASEBO", "ES with an adaptive gradient subspace", 0.1, 0.03, "adam"),
+    "des": EvosaxSpec("DES", "discovered ES (meta-learned recombination)", 0.1),
+    "esmc": EvosaxSpec("ESMC", "ES with a mirrored-sampling control variate", 0.1, 0.03, "adam"),
+    "rm_es": EvosaxSpec("Rm_ES", "rank-m ES (low-rank covariance)", 0.1),
+    "les": EvosaxSpec("LES", "learned ES (meta-learned update, evosax checkpoint)", 0.1),
+    "hill_climbing": EvosaxSpec("HillClimbing", "keep the best of mean and samples", 0.1),
+    "simulated_annealing": EvosaxSpec("SimulatedAnnealing", "simulated annealing", 0.1),
+    "iamalgam_univariate": EvosaxSpec("iAMaLGaM_Univariate", "iAMaLGaM, diagonal", 0.1),
+    "iamalgam_full": EvosaxSpec("iAMaLGaM_Full", "iAMaLGaM, full covariance", 0.1),
+}
+"""Registered evosax strategies. Left out, because the adapter cannot drive them soundly:
+xNES, MA-ES, LM-MA-ES, CR-FM-NES store the samples they drew in `ask` and update from those
+instead of from the population they are told (so told-back A2C-trained members would be
+ignored, and `ask`'s state could not be replayed, see `EvosaxES.tell`); GuidedES needs
+surrogate gradients; PersistentES and NoiseReuseES are for truncated unrolls; RandomSearch needs
+a sampling function; the SV variants run several populations; EvoTF-ES and CMA-anchored LES are
+learned strategies whose context models are far slower than the rollouts they steer;
+GradientlessDescent has no std to set."""
+
+
+@dataclass(frozen=True)
+class EvosaxES:
+    """Any registered evosax strategy behind the ask / tell interface, fitness maximised.
+
+    evosax minimises, so `tell` negates the fitness. The evosax object is built once, from
+    the static fields, and kept out of equality and hashing; its params are rebuilt on each
+    call (cheap, and safe to do inside a trace).
+    """
+
+    name: str
+    population_size: int
+    num_dims: int
+    std: float
+    learning_rate: float | None = None
+
+    def __post_init__(self):
+        spec = EVOSAX_STRATEGIES[self.name]
+        cls = distribution_based_algorithms[spec.evosax_name]
+        accepts = inspect.signature(cls.__init__).parameters
+        kwargs: dict[str, Any] = {}
+        if "std_schedule" in accepts:
+            kwargs["std_schedule"] = optax.constant_schedule(self.std)
+        if self.learning_rate is not None and "optimizer" in accepts:
+            kwargs["optimizer"] = OPTIMIZERS[spec.optimizer](self.learning_rate)
+        try:
+            es = cls(
+                population_size=self.population_size, solution=jnp.zeros(self.num_dims), **kwargs
+            )
+        except AssertionError as err:
+            raise EvoacError(
+                f"strategy {self.name} cannot use population_size={self.population_size}: "
+                f"{err or 'evosax rejected it'}"
+            ) from None
+        object.__setattr__(self, "_es", es)
+
+    @property
+    def params(self) -> Any:
+        params = self._es.default_params
+        if hasattr(params, "std_init"):
+            params = params.replace(std_init=jnp.asarray(self.std, dtype=jnp.float32))
+        return params
+
+    def init(self, key: jax.Array, mean: jax.Array) -> Any:
+        return self._es.init(key, mean, self.params)
+
+    def ask(self, key: jax.Array, state: Any) -> jax.Array:
+        population, _ = self._es.ask(key, state, self.params)
+        return population
+
+    def tell(self, key: jax.Array, state: Any, population: jax.Array, fitness: jax.Array) -> Any:
+        """Update from `population` (any points, e.g. A2C-trained members) and their fitness.
+
+        `ask` returns only the population, but some strategies also update their state there
+        (CMA-ES caches the eigendecomposition of its covariance). That update does not depend
+        on the key for any registered strategy (a test checks it), so it is replayed here.
+        """
+        _, state = self._es.ask(key, state, self.params)
+        state, _ = self._es.tell(key, population, -fitness, state, self.params)
+        return state
+
+    def mean(self, state: Any) -> jax.Array:
+        return state.mean
+
+    def with_mean(self, state: Any, mean: jax.Array) -> Any:
+        return state.replace(mean=mean)
+
+
+def _describe_evosax(spec: EvosaxSpec) -> str:
+    lr = f", {spec.optimizer} lr {spec.learning_rate:g}" if spec.learning_rate is not None else ""
+    return f"evosax {spec.evosax_name}: {spec.description} [std {spec.std:g}{lr}]"
+
+
+STRATEGY_DESCRIPTIONS: dict[str, str] = {
+    "paper": "the paper's: weighted or best candidate (es: selection, vanilla-ea2c: es_update), "
+    "ea2c: best member plus noisy copies",
+} | {name: _describe_evosax(spec) for name, spec in EVOSAX_STRATEGIES.items()}
 
 
 def strategy_names() -> list[str]:
@@ -162,24 +296,40 @@ def make_strategy(
     antithetic: bool = False,
     step_normalization: str = "population",
     keep_parent: bool = False,
+    strategy_std: float | None = None,
+    strategy_lr: float | None = None,
 ) -> Any:
-    """Build the strategy called `name`; `paper` picks weighted or best by `selection`."""
+    """Build the strategy called `name`; `paper` picks weighted or best by `selection`.
+
+    `std` and `learning_rate` are the paper strategy's; an evosax strategy uses `strategy_std`
+    and `strategy_lr`, or its tuned defaults from `EVOSAX_STRATEGIES` where those are None.
+    """
     if name == "paper":
         if selection == "best":
             return BestES(population_size, std, antithetic, keep_parent)
         return WeightedES(
             population_size, std, learning_rate, fitness_shaping, antithetic, step_normalization
         )
+    if name in EVOSAX_STRATEGIES:
+        spec = EVOSAX_STRATEGIES[name]
+        return EvosaxES(
+            name,
+            population_size,
+            num_dims,
+            spec.std if strategy_std is None else strategy_std,
+            spec.learning_rate if strategy_lr is None else strategy_lr,
+        )
     raise EvoacError(f"unknown strategy {name!r}; valid strategies: {', '.join(strategy_names())}")
 
 
 @dataclass(frozen=True)
-class ESConfig:
+class ESSettings:
+    """The ES settings every ES-based algorithm shares; `ESConfig` adds the paper variant."""
+
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
-    strategy: str = option("paper", "ES strategy (see `evoac list`)")
-    selection: str = option(
-        "weighted", "paper strategy: weighted combination or best candidate", choices=("weighted", "best")
+    strategy: str = option(
+        "paper", "ES strategy (see `evoac list`)", choices=tuple(STRATEGY_DESCRIPTIONS)
     )
     population_size: int = option(50, "candidates per generation", low=2)
     noise_std: float = option(0.1, "std of the Gaussian parameter noise", low=0.0, low_open=True)
@@ -188,11 +338,28 @@ class ESConfig:
         "zscore", "weights from returns (weighted ES)", choices=tuple(FITNESS_SHAPINGS)
     )
     step_normalization: str = option(
-        "population", "weighted step: lr/(pop*std)*sum or lr*unit vector", choices=("population", "unit")
+        "population",
+        "weighted step: lr/(pop*std)*sum or lr*unit vector",
+        choices=("population", "unit"),
     )
     antithetic: bool = option(False, "mirrored noise pairs eps, -eps")
     keep_parent: bool = option(False, "best ES: keep the parent unless a child beats it")
     greedy_actions: bool = option(True, "candidates act greedily (argmax) in their episode")
+    strategy_std: float | None = option(
+        None, "evosax strategy: initial std (none: its tuned default)", low=0.0, low_open=True
+    )
+    strategy_lr: float | None = option(
+        None, "evosax strategy: learning rate (none: its tuned default)", low=0.0, low_open=True
+    )
+
+
+@dataclass(frozen=True)
+class ESConfig(ESSettings):
+    selection: str = option(
+        "weighted",
+        "paper strategy: weighted combination or best candidate",
+        choices=("weighted", "best"),
+    )
 
 
 class ES:
@@ -217,6 +384,8 @@ class ES:
             antithetic=config.antithetic,
             step_normalization=config.step_normalization,
             keep_parent=config.keep_parent,
+            strategy_std=config.strategy_std,
+            strategy_lr=config.strategy_lr,
         )
         self.episodes_per_iteration = config.population_size
 
@@ -228,7 +397,9 @@ class ES:
     def policy_params(self, state: Any) -> Any:
         return self.unravel(self.strategy.mean(state))
 
-    def evaluate_candidates(self, population: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def evaluate_candidates(
+        self, population: jax.Array, key: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
         """One episode per candidate; returns `(returns, lengths)`, each `[population]`."""
 
         def one(flat, k):
@@ -237,7 +408,9 @@ class ES:
             def policy(obs, pk):
                 return networks.act(self.actor, params, obs, pk, greedy=self.config.greedy_actions)
 
-            returns, lengths = episode_returns(self.env, self.env_params, policy, k, self.horizon, 1)
+            returns, lengths = episode_returns(
+                self.env, self.env_params, policy, k, self.horizon, 1
+            )
             return returns[0], lengths[0]
 
         return jax.vmap(one)(population, jax.random.split(key, population.shape[0]))

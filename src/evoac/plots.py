@@ -72,7 +72,7 @@ def learning_curve(run: RunResults, path: Path, x: str = "episodes", max_seed_li
     )
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"training episode return (moving avg, {window} it.)")
-    ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
 import json
 import math
@@ -35,7 +36,7 @@ import numpy as np
 from flax import serialization, struct
 
 from evoac import analysis, networks
-from evoac.config import option, to_dict, validate
+from evoac.config import from_dict, option, to_dict, validate
 from evoac.envs import EnvSpec, EvoacError, episode_returns, make_env
 from evoac.registry import build_config, get_entry
 
@@ -57,6 +58,9 @@ class RunConfig:
     chunk_blocks: int = option(0, "eval blocks per compiled chunk (0: about 20 chunks)", low=0)
 
 
+MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
+
+
 class SeedCarry(struct.PyTreeNode):
     """Everything that changes during training, for one seed."""
 
@@ -70,7 +74,7 @@ class SeedCarry(struct.PyTreeNode):
     hit: jax.Array  # a training episode reached the first-hit threshold
     solved: jax.Array
     diverged: jax.Array
-    diverged_iteration: jax.Array
+    diverged_iteration: jax.Array  # numbered as in curves.csv (from 1); -1 if not diverged
 
 
 def _all_finite(tree: Any) -> jax.Array:
@@ -85,6 +89,11 @@ class Trainer:
         self.run = validate(run)
         self.algo_config = algo_config
         self.entry = get_entry(run.algo)
+        last_seed = run.seed + run.num_seeds - 1
+        if last_seed > MAX_SEED:
+            raise EvoacError(
+                f"seeds {run.seed}..{last_seed} go past {MAX_SEED}; lower --seed or --seeds"
+            )
         self.env, self.env_params, self.spec = make_env(run.env_id)
         self.algorithm = self.entry.build(algo_config, self.env, self.env_params, self.spec.horizon)
         per_iteration = self.algorithm.episodes_per_iteration
@@ -141,7 +150,7 @@ class Trainer:
             train_steps=carry.train_steps + steps,
             hit=carry.hit | (active & (metrics["train/return_max"] >= self.spec.threshold)),
             diverged=carry.diverged | diverging,
-            diverged_iteration=jnp.where(diverging, carry.iteration, carry.diverged_iteration),
+            diverged_iteration=jnp.where(diverging, carry.iteration + 1, carry.diverged_iteration),
         )
         record = {
             "active": active,
@@ -301,8 +310,8 @@ def prepare_out_dir(out: Path) -> Path:
     """Create `out` (and parents) or raise a one-line error if it cannot be written."""
     try:
         out.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".probe", delete=True)
-        probe.close()
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".probe", delete=True):
+            pass
     except OSError as err:
         raise EvoacError(f"--out {str(out)!r} is not writable: {err.strerror or err}") from None
     return out
@@ -378,8 +387,260 @@ def build_summary(
 def save_results(out: Path, trainer: Trainer, carries: SeedCarry, history: History, summary: dict) -> None:
     policy = jax.vmap(trainer.algorithm.policy_params)(carries.algo_state)
     _atomic_write(out / "policy_params.msgpack", serialization.to_bytes(jax.device_get(policy)))
-    _atomic_write(out / "curves.csv", curves_csv(history.rows))
+    rows, columns = history.rows, CURVE_COLUMNS
+    if trainer.entry.generational:  # one iteration is one generation
+        rows = [{**row, "generation": row["iteration"]} for row in rows]
+        columns = (*CURVE_COLUMNS[:2], "generation", *CURVE_COLUMNS[2:])
+    _atomic_write(out / "curves.csv", curves_csv(rows, columns))
     _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
+
+
+# ---- checkpoint and resume ---------------------------------------------------------------
+#
+# A run directory is written in this order: config.json, then checkpoint.msgpack after every
+# chunk (replaced atomically), then policy_params.msgpack, curves.csv and last summary.json.
+# So a directory with summary.json is finished, one with a checkpoint continues from it, and
+# one with only config.json starts again from the beginning; a kill at any moment leaves one
+# of these three states, and resuming replays the missing chunks exactly (iteration keys are
+# `fold_in(train_key, iteration)`, block keys `fold_in(eval_key, block)`).
+
+CHECKPOINT_FILE = "checkpoint.msgpack"
+CHECKPOINT_FORMAT = "evoac-checkpoint/1"
+RUN_FILES = (
+    "summary.json",  # first: removing it first means a half-removed run never looks finished
+    "config.json",
+    CHECKPOINT_FILE,
+    "curves.csv",
+    "policy_params.msgpack",
+    "eval.json",
+)
+
+
+def config_digest(record: dict) -> str:
+    """A fingerprint of a run's settings (not of the package versions)."""
+    canonical = json.dumps(
+        {"run": record.get("run"), "algo_config": record.get("algo_config")}, sort_keys=True
+    )
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def _existing_run_files(out: Path) -> list[str]:
+    return [name for name in RUN_FILES if (out / name).exists()] if out.is_dir() else []
+
+
+def _remove_stale_temps(out: Path) -> None:
+    """Temporary files of `_atomic_write` that a kill left behind."""
+    for name in RUN_FILES:
+        for tmp in out.glob(f".{name}.*.tmp"):
+            tmp.unlink(missing_ok=True)
+
+
+def claim_out_dir(out: Path, overwrite: bool = False) -> Path:
+    """Make `out` ready for a new run, or raise a one-line error and leave it untouched.
+
+    An `out` that already holds a run is refused unless `overwrite`, which removes that run's
+    files (and only those).
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise EvoacError(f"--out {str(out)!r} is a file; expected a directory")
+    found = _existing_run_files(out)
+    if found and not overwrite:
+        raise EvoacError(
+            f"--out {str(out)!r} already holds a run ({found[0]}); use --resume {out} to "
+            "continue it, --overwrite to replace it, or another --out"
+        )
+    prepare_out_dir(out)
+    for name in found:
+        (out / name).unlink(missing_ok=True)
+    _remove_stale_temps(out)
+    return out
+
+
+@dataclass
+class RunStatus:
+    """What a run directory holds, read without training anything."""
+
+    out: Path
+    record: dict
+    run: RunConfig
+    algo_config: Any
+    summary: dict | None
+    """The summary of a finished run, else None."""
+    next_block: int | None
+    """The block the checkpoint continues from; None when there is no checkpoint yet."""
+    total_blocks: int | None
+
+    @property
+    def finished(self) -> bool:
+        return self.summary is not None
+
+
+def read_run_config(out: Path, label: str = "--resume") -> tuple[dict, RunConfig, Any]:
+    """`(record, run, algo_config)` from `out/config.json`; one-line errors name `label`."""
+    out = Path(out)
+    where = f"{label} {str(out)!r}"
+    if not out.exists():
+        raise EvoacError(f"{where}: no such directory; expected a run directory of evoac train")
+    if not out.is_dir():
+        raise EvoacError(f"{where} is not a directory; expected a run directory of evoac train")
+    path = out / "config.json"
+    if not path.exists():
+        raise EvoacError(f"{where} is not an evoac run directory (no config.json)")
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise EvoacError(f"{where}: config.json is corrupt ({err})") from None
+    if not isinstance(record, dict) or not isinstance(record.get("run"), dict):
+        raise EvoacError(f"{where}: config.json is corrupt (no 'run' settings)")
+    try:
+        run = from_dict(RunConfig, record["run"])
+        algo_config = from_dict(get_entry(run.algo).config_cls, record.get("algo_config"))
+    except EvoacError as err:
+        raise EvoacError(f"{where}: config.json is invalid: {err}") from None
+    return record, run, algo_config
+
+
+def _read_checkpoint(out: Path, label: str) -> dict | None:
+    path = out / CHECKPOINT_FILE
+    if not path.exists():
+        return None
+    where = f"{label} {str(out)!r}: {CHECKPOINT_FILE} is corrupt"
+    hint = "; delete it to restart the run from the beginning"
+    try:
+        payload = serialization.msgpack_restore(path.read_bytes())
+    except Exception as err:  # msgpack raises several unrelated types on bad input
+        raise EvoacError(f"{where} ({type(err).__name__}){hint}") from None
+    keys = {"format", "digest", "next_block", "total_blocks", "leaves", "history"}
+    if not isinstance(payload, dict) or not keys <= set(payload):
+        raise EvoacError(f"{where} (missing fields){hint}")
+    if payload["format"] != CHECKPOINT_FORMAT:
+        found = payload["format"]
+        raise EvoacError(f"{where} (format {found!r}, expected {CHECKPOINT_FORMAT}){hint}")
+    return payload
+
+
+def inspect_run(out: Path, label: str = "--resume") -> RunStatus:
+    """Read and check a run directory (config, checkpoint header, summary) without training."""
+    out = Path(out)
+    record, run, algo_config = read_run_config(out, label)
+    summary = None
+    if (out / "summary.json").exists():
+        try:
+            summary = json.loads((out / "summary.json").read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            raise EvoacError(
+                f"{label} {str(out)!r}: summary.json is corrupt; delete it to rebuild the "
+                "results from the checkpoint"
+            ) from None
+    payload = _read_checkpoint(out, label)
+    if payload is not None and payload["digest"] != config_digest(record):
+        raise EvoacError(
+            f"{label} {str(out)!r}: {CHECKPOINT_FILE} belongs to other settings than config.json"
+        )
+    return RunStatus(
+        out=out,
+        record=record,
+        run=run,
+        algo_config=algo_config,
+        summary=summary,
+        next_block=None if payload is None else int(payload["next_block"]),
+        total_blocks=None if payload is None else int(payload["total_blocks"]),
+    )
+
+
+def _to_host(x: Any) -> np.ndarray:
+    if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+        x = jax.random.key_data(x)
+    return np.asarray(x)
+
+
+def save_checkpoint(
+    out: Path,
+    trainer: Trainer,
+    carries: SeedCarry,
+    history: History,
+    next_block: int,
+    digest: str,
+    elapsed_s: float,
+    compile_s: float,
+    resumes: int,
+) -> None:
+    """Atomically write everything needed to continue the run from `next_block`."""
+    leaves = jax.tree.leaves(carries)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "digest": digest,
+        "seeds": list(trainer.seeds),
+        "next_block": int(next_block),
+        "total_blocks": int(trainer.total_blocks),
+        "elapsed_s": float(elapsed_s),
+        "compile_s": float(compile_s),
+        "resumes": int(resumes),
+        "leaves": {str(i): _to_host(x) for i, x in enumerate(leaves)},
+        "history": json.dumps(dataclasses.asdict(history)),
+    }
+    _atomic_write(out / CHECKPOINT_FILE, serialization.msgpack_serialize(payload))
+
+
+@dataclass
+class Checkpoint:
+    carries: SeedCarry
+    history: History
+    next_block: int
+    elapsed_s: float
+    compile_s: float
+    resumes: int
+
+
+def load_checkpoint(
+    out: Path, trainer: Trainer, digest: str, label: str = "--resume"
+) -> Checkpoint | None:
+    """The checkpoint in `out` checked against `trainer`'s state layout; None if there is none."""
+    payload = _read_checkpoint(out, label)
+    if payload is None:
+        return None
+    where = f"{label} {str(out)!r}: {CHECKPOINT_FILE}"
+    if payload["digest"] != digest:
+        raise EvoacError(f"{where} belongs to other settings than config.json")
+    seeds = jnp.asarray(trainer.seeds, dtype=jnp.uint32)
+    template, treedef = jax.tree.flatten(jax.eval_shape(jax.vmap(trainer.init_carry), seeds))
+    stored = payload["leaves"]
+    if not isinstance(stored, dict) or len(stored) != len(template):
+        raise EvoacError(f"{where} does not match this algorithm's state; delete it to restart")
+    leaves = []
+    for i, spec in enumerate(template):
+        value = stored.get(str(i))
+        is_key = jnp.issubdtype(spec.dtype, jax.dtypes.prng_key)
+        expected_dtype = None if is_key else np.dtype(spec.dtype)
+        if not isinstance(value, np.ndarray) or (
+            not is_key and (value.shape != spec.shape or value.dtype != expected_dtype)
+        ):
+            raise EvoacError(f"{where} does not match this algorithm's state; delete it to restart")
+        leaves.append(jax.random.wrap_key_data(value) if is_key else jnp.asarray(value))
+    try:
+        fields = json.loads(payload["history"])
+        names = {f.name for f in dataclasses.fields(History)}
+        if set(fields) != names:
+            raise ValueError("history fields")
+        # JSON turns the int seed keys of the per-seed dicts into strings.
+        history = History(
+            **{
+                name: {int(k): v for k, v in value.items()} if isinstance(value, dict) else value
+                for name, value in fields.items()
+            }
+        )
+        next_block = int(payload["next_block"])
+    except (TypeError, ValueError, AttributeError):
+        raise EvoacError(f"{where} is corrupt (history); delete it to restart") from None
+    return Checkpoint(
+        carries=jax.tree.unflatten(treedef, leaves),
+        history=history,
+        next_block=next_block,
+        elapsed_s=float(payload.get("elapsed_s", 0.0)),
+        compile_s=float(payload.get("compile_s", 0.0)),
+        resumes=int(payload.get("resumes", 0)),
+    )
 
 
 def train(
@@ -387,28 +648,118 @@ def train(
     algo_config: Any | None = None,
     out: Path | None = None,
     progress: Any = True,
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
 ) -> dict:
-    """Train `run.num_seeds` seeds; write the results into `out` if given; return the summary."""
+    """Train `run.num_seeds` seeds; write the results into `out` if given; return the summary.
+
+    An `out` holding another run is refused unless `overwrite` (replace it) or `resume`
+    (continue it when its settings are these; a finished one is returned as it is).
+    Everything is validated before anything is written.
+    """
     start = time.perf_counter()
     if algo_config is None:
         algo_config = build_config(run.algo, run.preset)
+    validate(algo_config)
     trainer = Trainer(run, algo_config)
-    if out is not None:
-        out = prepare_out_dir(Path(out))
-        _atomic_write(out / "config.json", json.dumps(config_record(run, algo_config), indent=2))
-    carries = trainer.initial_carries()
-    compiled, compile_s = trainer.compile(carries)
-    history = History()
+    return run_trainer(trainer, out, progress, overwrite=overwrite, resume=resume, start=start)
+
+
+def run_trainer(
+    trainer: Trainer,
+    out: Path | None = None,
+    progress: Any = True,
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
+    start: float | None = None,
+) -> dict:
+    """`train` for a `Trainer` built by the caller (e.g. a subclass); same arguments."""
+    start = time.perf_counter() if start is None else start
+    if overwrite and resume:
+        raise EvoacError("--overwrite and --resume exclude each other; pick one")
+    record = config_record(trainer.run, trainer.algo_config)
+    if out is None:
+        return _execute(trainer, None, record, progress, start)
+    out = Path(out)
+    if resume and _existing_run_files(out):
+        status = inspect_run(out, label="--out")
+        if config_digest(status.record) != config_digest(record):
+            raise EvoacError(
+                f"--out {str(out)!r} holds a run with other settings; use --overwrite to "
+                "replace it or another --out"
+            )
+        if status.finished:
+            return status.summary
+        return _execute(trainer, out, status.record, progress, start, from_checkpoint=True)
+    claim_out_dir(out, overwrite)
+    _atomic_write(out / "config.json", json.dumps(record, indent=2))
+    return _execute(trainer, out, record, progress, start)
+
+
+def resume(out: Path, progress: Any = True) -> dict:
+    """Continue the run in `out` (its settings come from `out/config.json`) to the end.
+
+    A finished run is left as it is and its summary returned. The results equal those of an
+    uninterrupted run, however often and wherever it was stopped.
+    """
+    start = time.perf_counter()
+    status = inspect_run(Path(out))
+    if status.finished:
+        return status.summary
+    trainer = Trainer(status.run, status.algo_config)
+    return _execute(trainer, status.out, status.record, progress, start, from_checkpoint=True)
+
+
+def _execute(
+    trainer: Trainer,
+    out: Path | None,
+    record: dict,
+    progress: Any,
+    start: float,
+    from_checkpoint: bool = False,
+) -> dict:
+    """Run the chunks from the checkpoint in `out` (if `from_checkpoint`) or from the start."""
+    digest = config_digest(record)
+    history, carries, next_block = History(), None, 0
+    elapsed_before, compile_s, resumes = 0.0, 0.0, 0
+    if from_checkpoint:
+        checkpoint = load_checkpoint(out, trainer, digest)
+        resumes = 1
+        if checkpoint is not None:
+            carries, history = checkpoint.carries, checkpoint.history
+            next_block = checkpoint.next_block
+            elapsed_before, compile_s = checkpoint.elapsed_s, checkpoint.compile_s
+            resumes = checkpoint.resumes + 1
+        _remove_stale_temps(out)
+    if carries is None:
+        carries = trainer.initial_carries()
+
+    def pending() -> bool:
+        still_training = np.asarray(jax.vmap(trainer._training)(carries))
+        return next_block < trainer.total_blocks and bool(still_training.any())
+
+    compiled = None
+    if pending():
+        compiled, seconds = trainer.compile(carries)
+        compile_s += seconds
     with _progress(progress, trainer) as bar:
-        for first_block in range(0, trainer.total_blocks, trainer.chunk_blocks):
-            carries, out_chunk = compiled(carries, jnp.int32(first_block))
-            history.add_chunk(trainer.seeds, out_chunk, trainer.spec.threshold)
+        if history.rows:
             bar.update(trainer, carries, history)
-            still_training = np.asarray(jax.vmap(trainer._training)(carries))
-            if not still_training.any():
-                break
-    wall = time.perf_counter() - start
+        while compiled is not None and pending():
+            carries, out_chunk = compiled(carries, jnp.int32(next_block))
+            next_block += trainer.chunk_blocks
+            history.add_chunk(trainer.seeds, out_chunk, trainer.spec.threshold)
+            if out is not None:
+                elapsed = elapsed_before + time.perf_counter() - start
+                save_checkpoint(
+                    out, trainer, carries, history, next_block, digest, elapsed, compile_s, resumes
+                )
+            bar.update(trainer, carries, history)
+    wall = elapsed_before + time.perf_counter() - start
     summary = build_summary(trainer, carries, history, wall, compile_s)
+    summary["resumes"] = resumes
     if out is not None:
         save_results(out, trainer, carries, history, summary)
     return summary

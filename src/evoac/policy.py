@@ -1,0 +1,204 @@
+"""Trained policies as plain callables: a numpy observation in, an integer action out.
+
+    policy = evoac.load_policy("runs/a2c-CartPole-v0", seed=3)
+    env = gymnasium.make("CartPole-v0")
+    obs, _ = env.reset(seed=0)
+    obs, reward, terminated, truncated, _ = env.step(policy(obs))
+
+The actor is rebuilt from the run's `config.json` (through the algorithm registry, so every
+algorithm's actor comes back the same way) and its parameters from `policy_params.msgpack`,
+where they are stacked over seeds.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from evoac.envs import EnvSpec, EvoacError, env_dims, make_env
+from evoac.registry import get_entry
+from evoac.runner import RunConfig, read_run_config
+
+PARAMS_FILE = "policy_params.msgpack"
+
+
+@dataclass(frozen=True)
+class TrainedRun:
+    """A finished run directory: settings, rebuilt algorithm and the seeds' final actors."""
+
+    path: Path
+    run: RunConfig
+    algo_config: Any
+    algorithm: Any
+    spec: EnvSpec
+    obs_dim: int
+    num_actions: int
+    params: Any
+    """Actor parameters of every seed, stacked on a leading seed axis."""
+    summary: dict | None
+
+    @property
+    def seeds(self) -> list[int]:
+        return list(range(self.run.seed, self.run.seed + self.run.num_seeds))
+
+    def seed_index(self, seed: int | None) -> int:
+        if seed is None:
+            return 0
+        if seed not in self.seeds:
+            raise EvoacError(
+                f"seed {seed} is not in the run {str(self.path)!r}; "
+                f"expected one of {self.seeds[0]}..{self.seeds[-1]}"
+            )
+        return self.seeds.index(seed)
+
+    def params_of(self, seed: int | None) -> Any:
+        i = self.seed_index(seed)
+        return jax.tree.map(lambda x: x[i], self.params)
+
+    @functools.cached_property
+    def _apply(self) -> Any:
+        return jax.jit(self.algorithm.actor.apply)
+
+    def policy(
+        self,
+        seed: int | None = None,
+        *,
+        stochastic: bool = False,
+        rng: np.random.Generator | int | Sequence[int] | None = None,
+    ) -> Policy:
+        """The final policy of `seed` (default: the first) as a numpy callable."""
+        index = self.seed_index(seed)
+        return Policy(
+            self._apply,
+            self.params_of(self.seeds[index]),
+            self.obs_dim,
+            self.num_actions,
+            stochastic=stochastic,
+            rng=rng,
+            env_id=self.run.env_id,
+            seed=self.seeds[index],
+            algo=self.run.algo,
+        )
+
+    def status_of(self, seed: int) -> str | None:
+        if self.summary is None:
+            return None
+        for row in self.summary.get("per_seed", []):
+            if row.get("seed") == seed:
+                return row.get("status")
+        return None
+
+
+def load_run(run_dir: str | Path) -> TrainedRun:
+    """Read a finished run directory; one-line `EvoacError`s for missing or corrupt files."""
+    path = Path(run_dir)
+    _, run, algo_config = read_run_config(path, label="run directory")
+    where = f"run directory {str(path)!r}"
+    params_path = path / PARAMS_FILE
+    if not params_path.exists():
+        raise EvoacError(
+            f"{where} has no {PARAMS_FILE}: the run has not finished; "
+            f"continue it with `evoac train --resume {path}`"
+        )
+    env, env_params, spec = make_env(run.env_id)
+    algorithm = get_entry(run.algo).build(algo_config, env, env_params, spec.horizon)
+    obs_dim, num_actions = env_dims(env, env_params)
+    template = jax.eval_shape(algorithm.actor.init, jax.random.PRNGKey(0), jnp.zeros((obs_dim,)))
+    try:
+        restored = serialization.msgpack_restore(params_path.read_bytes())
+    except Exception as err:  # msgpack raises several unrelated types on bad input
+        raise EvoacError(f"{where}: {PARAMS_FILE} is corrupt ({type(err).__name__})") from None
+    expected = jax.tree.structure(template)
+    if not isinstance(restored, dict) or jax.tree.structure(restored) != expected:
+        raise EvoacError(f"{where}: {PARAMS_FILE} does not match the actor in config.json")
+    for leaf, spec_leaf in zip(jax.tree.leaves(restored), jax.tree.leaves(template), strict=True):
+        if not isinstance(leaf, np.ndarray) or leaf.shape != (run.num_seeds, *spec_leaf.shape):
+            raise EvoacError(f"{where}: {PARAMS_FILE} does not match the actor in config.json")
+    summary = None
+    if (path / "summary.json").exists():
+        try:
+            summary = json.loads((path / "summary.json").read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            summary = None
+    return TrainedRun(
+        path, run, algo_config, algorithm, spec, obs_dim, num_actions, restored, summary
+    )
+
+
+class Policy:
+    """The final actor of one seed: call it on one observation (-> int) or a batch (-> ints).
+
+    Greedy (the most likely action) by default; with `stochastic=True` it samples from the
+    categorical policy using `rng` (a `numpy.random.Generator` or a seed).
+    """
+
+    def __init__(
+        self,
+        apply: Any,
+        params: Any,
+        obs_dim: int,
+        num_actions: int,
+        *,
+        stochastic: bool = False,
+        rng: np.random.Generator | int | Sequence[int] | None = None,
+        env_id: str = "",
+        seed: int = 0,
+        algo: str = "",
+    ):
+        self.params = params
+        self.obs_dim, self.num_actions = obs_dim, num_actions
+        self.stochastic = stochastic
+        self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        self.env_id, self.seed, self.algo = env_id, seed, algo
+        self._logits = apply  # (params, obs) -> logits, jitted
+
+    def logits(self, obs: Any) -> np.ndarray:
+        """Action logits for one observation `[obs_dim]` or a batch `[n, obs_dim]`."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.shape[-1:] != (self.obs_dim,) or obs.ndim > 2:
+            raise ValueError(
+                f"observation of shape {obs.shape}; expected ({self.obs_dim},) or "
+                f"(n, {self.obs_dim}) for {self.env_id}"
+            )
+        return np.asarray(self._logits(self.params, obs))
+
+    def probabilities(self, obs: Any) -> np.ndarray:
+        logits = self.logits(obs)
+        z = np.exp(logits - logits.max(-1, keepdims=True))
+        return z / z.sum(-1, keepdims=True)
+
+    def __call__(self, obs: Any) -> int | np.ndarray:
+        logits = self.logits(obs)
+        if self.stochastic:
+            logits = logits + self.rng.gumbel(size=logits.shape)  # Gumbel-max: a categorical draw
+        actions = logits.argmax(-1)
+        return int(actions) if actions.ndim == 0 else actions.astype(np.int64)
+
+    def __repr__(self) -> str:
+        mode = "stochastic" if self.stochastic else "greedy"
+        return f"Policy({self.algo} on {self.env_id}, seed {self.seed}, {mode})"
+
+
+def load_policy(
+    run_dir: str | Path,
+    seed: int | None = None,
+    *,
+    stochastic: bool = False,
+    rng: np.random.Generator | int | Sequence[int] | None = None,
+) -> Policy:
+    """The final policy of `seed` (default: the run's first seed) of a finished run.
+
+    Returns a callable mapping one numpy observation to an int action (a batch to an int
+    array); no JAX knowledge is needed to use it, e.g. in a plain Gymnasium loop. `rng` seeds
+    the sampling of `stochastic=True`.
+    """
+    return load_run(run_dir).policy(seed, stochastic=stochastic, rng=rng)

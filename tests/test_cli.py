@@ -1,0 +1,191 @@
+"""The real CLI in subprocesses: results files of `train`, one-line errors, `list`, `--help`.
+
+Each subprocess pays for importing JAX, so all of them start at once in one module fixture.
+"""
+
+import csv
+import dataclasses
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+from flax import serialization
+
+from evoac.a2c import A2CConfig
+from evoac.envs import ENV_SPECS
+from evoac.es import ESConfig
+from evoac.registry import ALGORITHMS, build_config
+
+EVOAC = [sys.executable, "-m", "evoac.cli"]
+SCRIPT = str(Path(sys.executable).parent / "evoac")
+MAX_PARALLEL = 3  # each process spends seconds importing JAX; more only thrashes 2 cores
+
+# name -> (arguments after `train`, substrings the error line must contain)
+BAD_INPUTS = {
+    "unknown-algorithm": (["nope"], ["'nope'", "a2c", "es-best"]),
+    "unknown-env": (["a2c", "--env", "Pong-v9"], ["'Pong-v9'", "CartPole-v0", "Acrobot-v1"]),
+    "unknown-field": (["a2c", "--set", "gama=0.9"], ["'gama'", "gamma"]),
+    "zero-seeds": (["a2c", "--seeds", "0"], ["0", ">= 1"]),
+    "zero-max-episodes": (["a2c", "--max-episodes", "0"], ["max_episodes=0", ">= 1"]),
+    "seeds-not-int": (["a2c", "--seeds", "x"], ["--seeds", "integer"]),
+    "gamma-not-float": (["a2c", "--set", "gamma=abc"], ["'abc'", "float"]),
+}
+
+# the columns issue 2 lists for curves.csv
+CURVE_COLUMNS = (
+    "seed", "iteration", "train_episodes", "train_steps", "return_mean", "return_max",
+    "eval_return_mean",
+)  # fmt: skip
+
+TRAIN_ARGS = [
+    "train", "es", "--seed", "5", "--seeds", "2", "--max-episodes", "120",
+    "--eval-every", "50", "--eval-episodes", "5",
+    "--set", "population_size=20", "--set", "noise_std=0.05", "--quiet",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def cli(tmp_path_factory):
+    """Run every command of this module concurrently; name -> (returncode, stdout, stderr)."""
+    tmp = tmp_path_factory.mktemp("cli")
+    blocker = tmp / "a-regular-file"
+    blocker.write_text("not a directory")
+    commands = {
+        "train": EVOAC + TRAIN_ARGS + ["--out", str(tmp / "run")],
+        "list": [SCRIPT, "list"],
+        "help": EVOAC + ["train", "--help"],
+        "unwritable-out": EVOAC + ["train", "a2c", "--out", str(blocker / "run")],
+    }
+    for name, (args, _) in BAD_INPUTS.items():
+        commands[name] = EVOAC + ["train", *args, "--out", str(tmp / name)]
+
+    def execute(cmd):
+        proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=300)
+        return proc.returncode, proc.stdout, proc.stderr
+
+    with ThreadPoolExecutor(MAX_PARALLEL) as pool:  # `train` first: it is the longest
+        results = dict(zip(commands, pool.map(execute, commands.values()), strict=True))
+    results["tmp"] = tmp
+    return results
+
+
+@pytest.fixture(scope="module")
+def run_dir(cli):
+    code, stdout, stderr = cli["train"]
+    assert code == 0, stderr
+    return cli["tmp"] / "run"
+
+
+def test_train_writes_every_results_file_atomically(run_dir, cli):
+    names = {p.name for p in run_dir.iterdir()}
+    assert {"config.json", "summary.json", "curves.csv", "policy_params.msgpack"} <= names
+    assert not [n for n in names if n.endswith(".tmp")], "temporary files left behind"
+    assert str(run_dir) in cli["train"][1]
+
+
+def test_summary_has_every_listed_key(run_dir):
+    summary = json.loads((run_dir / "summary.json").read_text())
+    for key in (
+        "algo", "env", "seeds", "threshold", "solve_score", "per_seed", "aggregate",
+        "wall_time_s", "compile_time_s", "train_steps_total", "steps_per_s",
+    ):  # fmt: skip
+        assert key in summary, key
+    assert (summary["algo"], summary["env"], summary["seeds"]) == ("es", "CartPole-v0", [5, 6])
+    assert (summary["threshold"], summary["solve_score"]) == (200, 195)
+    assert [p["seed"] for p in summary["per_seed"]] == [5, 6]
+    for entry in summary["per_seed"]:
+        for key in (
+            "seed", "first_hit_episodes", "solved_episodes", "final_eval_return",
+            "train_episodes", "train_steps", "status",
+        ):  # fmt: skip
+            assert key in entry, key
+        assert entry["train_episodes"] == 120  # population 20 from --set, 6 generations
+        assert entry["status"] in {"solved", "budget", "diverged"}
+    aggregate = summary["aggregate"]
+    for name in ("first_hit_episodes", "solved_episodes"):
+        assert {"mean", "median", "iqm", "ci95"} <= set(aggregate[name])
+        assert len(aggregate[name]["ci95"]) == 2
+    assert 0.0 <= aggregate["first_hit_rate"] <= 1.0
+    assert 0.0 <= aggregate["solved_rate"] <= 1.0
+    assert summary["train_steps_total"] == sum(p["train_steps"] for p in summary["per_seed"])
+
+
+def test_curves_csv_has_the_listed_columns(run_dir):
+    with open(run_dir / "curves.csv", newline="") as handle:
+        reader = csv.DictReader(handle)
+        rows = list(reader)
+    listed = [c for c in reader.fieldnames if c in CURVE_COLUMNS]
+    assert listed == list(CURVE_COLUMNS)  # extra columns (ES: generation) may sit between
+    assert len(rows) == 2 * 6
+    assert {r["seed"] for r in rows} == {"5", "6"}
+    assert any(r["eval_return_mean"] == "" for r in rows)
+    assert any(r["eval_return_mean"] != "" for r in rows)
+
+
+def test_config_json_is_enough_to_rerun(run_dir):
+    record = json.loads((run_dir / "config.json").read_text())
+    assert record["run"]["algo"] == "es"
+    assert (record["run"]["seed"], record["run"]["num_seeds"]) == (5, 2)
+    assert record["run"]["max_episodes"] == 120
+    assert {"evoac", "jax", "gymnax"} <= set(record["versions"])
+    fields = {f.name for f in dataclasses.fields(ESConfig)}
+    assert set(record["algo_config"]) == fields
+    restored = ESConfig(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in record["algo_config"].items()}
+    )
+    expected = build_config("es", "paper", {"population_size": "20", "noise_std": "0.05"})
+    assert restored == expected
+
+
+def test_policy_params_hold_every_seed(run_dir):
+    params = serialization.msgpack_restore((run_dir / "policy_params.msgpack").read_bytes())
+    leaves = [np.asarray(x) for x in _leaves(params)]
+    assert leaves and all(leaf.shape[0] == 2 for leaf in leaves)
+    assert all(np.isfinite(leaf).all() for leaf in leaves)
+
+
+def _leaves(tree):
+    if isinstance(tree, dict):
+        for value in tree.values():
+            yield from _leaves(value)
+    else:
+        yield tree
+
+
+@pytest.mark.parametrize("name", [*BAD_INPUTS, "unwritable-out"])
+def test_bad_input_exits_2_with_one_line(cli, name):
+    code, stdout, stderr = cli[name]
+    assert code == 2, (stdout, stderr)
+    assert "Traceback" not in stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    expected = BAD_INPUTS[name][1] if name in BAD_INPUTS else ["a-regular-file", "not writable"]
+    for text in expected:
+        assert text in lines[0], (text, lines[0])
+    if name != "unwritable-out":
+        assert not (cli["tmp"] / name).exists(), "a bad run must not create its --out"
+
+
+def test_list_mentions_every_algorithm_env_and_preset(cli):
+    code, stdout, stderr = cli["list"]
+    assert code == 0, stderr
+    for name in ALGORITHMS:
+        assert name in stdout
+    for env_id in ENV_SPECS:
+        assert env_id in stdout
+    assert "--preset paper" in stdout
+
+
+def test_train_help_lists_options_and_config_fields(cli):
+    code, stdout, stderr = cli["help"]
+    assert code == 0, stderr
+    for option in ("--env", "--seed", "--seeds", "--max-episodes", "--preset", "--out", "--set"):
+        assert option in stdout
+    for config_cls in (A2CConfig, ESConfig):
+        for field in dataclasses.fields(config_cls):
+            assert field.name in stdout, field.name
+    assert "discount factor" in stdout  # field docs become the help text

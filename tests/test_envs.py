@@ -1,0 +1,181 @@
+"""Environment ids, masked whole-episode rollouts, and gymnax / Gymnasium CartPole parity."""
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evoac.envs import ENV_SPECS, EvoacError, episode_returns, get_env_spec, make_env, rollout
+
+
+def random_policy(obs, key):
+    return jax.random.randint(key, (), 0, 2)
+
+
+def balancing_policy(obs, key):
+    """A hand-tuned linear controller that keeps CartPole up for well over 200 steps."""
+    return (obs[2] + 0.5 * obs[3] + 0.05 * obs[0] + 0.1 * obs[1] > 0).astype(jnp.int32)
+
+
+def batch_rollout(env_tuple, policy, horizon, num_episodes, seed=0):
+    env, params, _ = env_tuple
+    keys = jax.random.split(jax.random.PRNGKey(seed), num_episodes)
+    run = jax.jit(jax.vmap(lambda k: rollout(env, params, policy, k, horizon)))
+    return jax.tree.map(np.asarray, run(keys))
+
+
+@pytest.mark.parametrize(
+    ("env_id", "horizon", "threshold", "solve_score"),
+    [
+        ("CartPole-v0", 200, 200, 195),
+        ("CartPole-v1", 500, 500, 475),
+        ("MountainCar-v0", 200, -110, -110),
+        ("Acrobot-v1", 500, -100, -100),
+    ],
+)
+def test_env_specs_and_horizon_applied(env_id, horizon, threshold, solve_score):
+    env, params, spec = make_env(env_id)
+    assert (spec.horizon, spec.threshold, spec.solve_score) == (horizon, threshold, solve_score)
+    assert params.max_steps_in_episode == horizon
+
+
+def test_unknown_env_id_raises_one_line_error_listing_valid_ids():
+    with pytest.raises(EvoacError) as info:
+        get_env_spec("CartPole-v9")
+    message = str(info.value)
+    assert "CartPole-v9" in message
+    assert "\n" not in message
+    for env_id in ENV_SPECS:
+        assert env_id in message
+    with pytest.raises(EvoacError):
+        make_env("Pong-v0")
+
+
+def test_rollout_masks_steps_after_episode_end(cartpole):
+    horizon = cartpole[2].horizon
+    traj = batch_rollout(cartpole, random_policy, horizon, num_episodes=32)
+    lengths = traj.valid.sum(-1)
+    assert (lengths < horizon).all(), "a random policy should always fall well before 200 steps"
+    steps = np.arange(horizon)
+    for i, length in enumerate(lengths):
+        np.testing.assert_array_equal(traj.valid[i], steps < length)
+        np.testing.assert_array_equal(traj.rewards[i], (steps < length).astype(np.float32))
+        # the pole fell at the last valid step: terminated there and only there
+        np.testing.assert_array_equal(traj.terminated[i], steps == length - 1)
+    assert not traj.truncated.any()
+    np.testing.assert_array_equal((traj.terminated | traj.truncated).sum(-1), 1)
+    np.testing.assert_array_equal(np.asarray(traj.length), lengths)
+    np.testing.assert_array_equal(np.asarray(traj.episode_return), lengths.astype(np.float32))
+
+
+def test_truncated_at_horizon_and_kept_apart_from_terminated(cartpole):
+    # Scan longer than the 200-step limit: the time limit cuts, the extra steps are masked.
+    traj = batch_rollout(cartpole, balancing_policy, 250, num_episodes=8)
+    assert (traj.valid.sum(-1) == 200).all()
+    assert not traj.terminated.any()
+    expected = np.arange(250) == 199
+    for i in range(8):
+        np.testing.assert_array_equal(traj.truncated[i], expected)
+        assert traj.rewards[i, 200:].sum() == 0
+    np.testing.assert_array_equal(traj.episode_return, 200.0)
+
+
+def test_mountaincar_idle_policy_is_truncated_with_return_minus_horizon():
+    env_tuple = make_env("MountainCar-v0")
+
+    def idle(obs, key):
+        return jnp.int32(1)  # no push: the car never leaves the valley
+
+    traj = batch_rollout(env_tuple, idle, 200, num_episodes=4)
+    np.testing.assert_array_equal(traj.episode_return, -200.0)
+    assert traj.truncated[:, -1].all() and not traj.terminated.any()
+
+
+def test_episode_returns_counts_only_valid_steps(cartpole):
+    env, params, spec = cartpole
+    fn = jax.jit(lambda k: episode_returns(env, params, random_policy, k, spec.horizon, 16))
+    returns, lengths = fn(jax.random.PRNGKey(3))
+    assert returns.shape == lengths.shape == (16,)
+    np.testing.assert_array_equal(np.asarray(returns), np.asarray(lengths, dtype=np.float32))
+    assert int(lengths.max()) < spec.horizon
+
+
+# ---- parity with Gymnasium ------------------------------------------------------------------
+
+
+def gymnasium_cartpole():
+    env = gymnasium.make("CartPole-v1").unwrapped
+    env.reset(seed=0)
+    return env
+
+
+def set_state(env_state, values):
+    x, x_dot, theta, theta_dot = (jnp.float32(v) for v in values)
+    return env_state.replace(x=x, x_dot=x_dot, theta=theta, theta_dot=theta_dot)
+
+
+def test_cartpole_single_step_matches_gymnasium(cartpole):
+    env, params, _ = cartpole
+    rng = np.random.default_rng(0)
+    # wide states, many near or past the termination bounds
+    states = rng.uniform([-2.6, -3.0, -0.25, -3.5], [2.6, 3.0, 0.25, 3.5], size=(500, 4))
+    actions = rng.integers(0, 2, size=500)
+    states = states.astype(np.float32)
+    _, template = env.reset_env(jax.random.PRNGKey(0), params)
+
+    def step(values, action):
+        obs, _, reward, terminated, _ = env.step_env(
+            jax.random.PRNGKey(0), set_state(template, values), action, params
+        )
+        return obs, reward, terminated
+
+    obs, rewards, terminated = jax.tree.map(np.asarray, jax.jit(jax.vmap(step))(states, actions))
+    gym = gymnasium_cartpole()
+    for i in range(len(states)):
+        gym.state = states[i].astype(np.float64)
+        gym.steps_beyond_terminated = None
+        g_obs, g_reward, g_terminated, g_truncated, _ = gym.step(int(actions[i]))
+        np.testing.assert_allclose(obs[i], g_obs, rtol=1e-5, atol=1e-6)
+        assert bool(terminated[i]) == g_terminated
+        assert not g_truncated
+        # gymnax rewards depend on whether the *previous* state was terminal
+        previously_terminal = abs(states[i, 0]) > 2.4 or abs(states[i, 2]) > 12 * 2 * np.pi / 360
+        assert rewards[i] == (0.0 if previously_terminal else g_reward)
+    assert terminated.any() and not terminated.all()
+
+
+def test_cartpole_episodes_match_gymnasium_step_by_step(cartpole):
+    """Free-running episodes from many start states with the same random actions."""
+    env, params, _ = cartpole
+    num_episodes, max_steps = 40, 200
+    rng = np.random.default_rng(1)
+    starts = rng.uniform(-0.05, 0.05, size=(num_episodes, 4)).astype(np.float32)
+    actions = rng.integers(0, 2, size=(num_episodes, max_steps))
+    _, template = env.reset_env(jax.random.PRNGKey(0), params)
+
+    def episode(values, action_seq):
+        def body(state, action):
+            obs, state, reward, terminated, _ = env.step_env(
+                jax.random.PRNGKey(0), state, action, params
+            )
+            return state, (obs, reward, terminated)
+
+        return jax.lax.scan(body, set_state(template, values), action_seq)[1]
+
+    obs, rewards, terminated = jax.tree.map(np.asarray, jax.jit(jax.vmap(episode))(starts, actions))
+    gym = gymnasium_cartpole()
+    compared = 0
+    for i in range(num_episodes):
+        gym.state = starts[i].astype(np.float64)
+        gym.steps_beyond_terminated = None
+        for t in range(max_steps):
+            g_obs, g_reward, g_terminated, _, _ = gym.step(int(actions[i, t]))
+            np.testing.assert_allclose(obs[i, t], g_obs, rtol=1e-4, atol=1e-5)
+            assert rewards[i, t] == g_reward
+            assert bool(terminated[i, t]) == g_terminated, (i, t)
+            compared += 1
+            if g_terminated:
+                break
+        assert g_terminated, "random actions should drop the pole within 200 steps"
+    assert compared > 400

@@ -1,0 +1,21 @@
+"""Learning: the paper's algorithms reach CartPole-200 in most seeds within the default budget."""
+
+import pytest
+
+from evoac.registry import get_entry
+from evoac.runner import RunConfig, train
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["a2c", "es", "es-best"])
+def test_first_hit_in_90_percent_of_16_seeds(algo):
+    budget = get_entry(algo).default_max_episodes
+    summary = train(RunConfig(algo=algo, num_seeds=16, max_episodes=budget), progress=False)
+    hits = [p["first_hit_episodes"] for p in summary["per_seed"]]
+    assert sum(h is not None for h in hits) >= 0.9 * 16, hits
+    assert summary["aggregate"]["first_hit_rate"] >= 0.9
+    for entry in summary["per_seed"]:
+        assert entry["train_episodes"] <= budget
+        assert entry["train_episodes"] == entry["iterations"] * summary["episodes_per_iteration"]
+        if entry["first_hit_episodes"] is not None:
+            assert entry["first_hit_episodes"] <= entry["train_episodes"]

@@ -1,0 +1,146 @@
+"""Runner accounting, determinism, and independence from batch and chunk size.
+
+Every run here compiles once (seconds), so the runs are module fixtures shared by the tests.
+"""
+
+import csv
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from flax import serialization
+
+from evoac.registry import build_config
+from evoac.runner import CURVE_COLUMNS, RunConfig, Trainer, train
+
+TIMING_KEYS = {"wall_time_s", "compile_time_s", "steps_per_s"}
+
+
+def run(out: Path, algo_overrides: dict | None = None, **run_fields):
+    """Train into `out`; return the summary, the curve rows, and the policy parameters."""
+    config = RunConfig(**run_fields)
+    algo_config = build_config(config.algo, config.preset, algo_overrides)
+    summary = train(config, algo_config, out=out, progress=False)
+    with open(out / "curves.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    params = serialization.msgpack_restore((out / "policy_params.msgpack").read_bytes())
+    return summary, rows, params
+
+
+def seed_rows(rows, seed):
+    return [r for r in rows if int(r["seed"]) == seed]
+
+
+def column(rows, name, kind=int):
+    return np.array([kind(r[name]) for r in rows])
+
+
+def without_timing(summary):
+    return {k: v for k, v in summary.items() if k not in TIMING_KEYS}
+
+
+# 170 episodes of population 50 is 3 generations: the budget is never overspent.
+ES_RUN = dict(algo="es", num_seeds=2, max_episodes=170, eval_every=50, eval_episodes=5)
+# A2C with 2 episodes per update, 8 seeds: 20 iterations, 4 evaluation blocks.
+A2C_RUN = dict(algo="a2c", num_seeds=8, max_episodes=41, eval_every=10, eval_episodes=5)
+A2C_OVERRIDES = {"episodes_per_update": 2}
+
+
+@pytest.fixture(scope="module")
+def es_run(tmp_path_factory):
+    return run(tmp_path_factory.mktemp("es"), early_stop=False, **ES_RUN)
+
+
+@pytest.fixture(scope="module")
+def a2c_batch(tmp_path_factory):
+    return run(tmp_path_factory.mktemp("a2c8"), A2C_OVERRIDES, **A2C_RUN)
+
+
+def test_es_uses_population_times_generations_episodes(es_run):
+    summary, rows, _ = es_run
+    population, generations = 50, 3
+    assert summary["episodes_per_iteration"] == population
+    for entry in summary["per_seed"]:
+        assert entry["train_episodes"] == population * generations
+        assert entry["iterations"] == generations
+        curve = seed_rows(rows, entry["seed"])
+        np.testing.assert_array_equal(column(curve, "iteration"), [1, 2, 3])
+        np.testing.assert_array_equal(column(curve, "train_episodes"), [50, 100, 150])
+
+
+def test_es_train_steps_are_the_candidates_episode_lengths(es_run):
+    summary, rows, _ = es_run
+    for entry in summary["per_seed"]:
+        curve = seed_rows(rows, entry["seed"])
+        steps = column(curve, "train_steps")
+        assert steps[-1] == entry["train_steps"]
+        # CartPole pays 1 per step: a generation's steps are its returns summed
+        per_generation = np.diff(steps, prepend=0)
+        np.testing.assert_allclose(per_generation, column(curve, "return_mean", float) * 50)
+        assert entry["train_steps"] < entry["train_episodes"] * 200  # padding not counted
+    assert summary["train_steps_total"] == sum(p["train_steps"] for p in summary["per_seed"])
+
+
+def test_a2c_uses_episodes_per_update_per_iteration(a2c_batch):
+    summary, rows, _ = a2c_batch
+    assert summary["episodes_per_iteration"] == 2
+    for entry in summary["per_seed"]:
+        curve = seed_rows(rows, entry["seed"])
+        iterations = entry["iterations"]
+        assert entry["train_episodes"] == 2 * iterations
+        np.testing.assert_array_equal(column(curve, "iteration"), np.arange(1, iterations + 1))
+        np.testing.assert_array_equal(
+            column(curve, "train_episodes"), 2 * column(curve, "iteration")
+        )
+        if entry["status"] != "solved":
+            assert iterations == 20  # 41 // 2: the whole budget, and never more
+
+
+def test_a2c_train_steps_equal_sum_of_episode_lengths(a2c_batch):
+    summary, rows, _ = a2c_batch
+    for entry in summary["per_seed"]:
+        curve = seed_rows(rows, entry["seed"])
+        lengths = column(curve, "return_mean", float) * 2  # two episodes, reward 1 per step
+        assert entry["train_steps"] == pytest.approx(lengths.sum())
+        np.testing.assert_allclose(column(curve, "train_steps"), np.cumsum(lengths))
+
+
+def test_curves_have_one_row_per_seed_per_iteration(a2c_batch):
+    summary, rows, _ = a2c_batch
+    assert [c for c in rows[0] if c in CURVE_COLUMNS] == list(CURVE_COLUMNS)
+    assert len(rows) == sum(p["iterations"] for p in summary["per_seed"])
+    evaluated = [r for r in rows if r["eval_return_mean"] != ""]
+    # evaluation every 10 episodes = every 5 iterations, at the end of each block
+    assert {int(r["iteration"]) % 5 for r in evaluated} == {0}
+    assert summary["eval_episodes_total"] == 5 * len(evaluated)
+
+
+def test_same_seed_same_summary(a2c_batch, tmp_path):
+    again = run(tmp_path, A2C_OVERRIDES, **A2C_RUN)
+    assert without_timing(again[0]) == without_timing(a2c_batch[0])
+    assert again[1] == a2c_batch[1]
+    assert jax.tree.all(jax.tree.map(np.array_equal, again[2], a2c_batch[2]))
+
+
+def test_seed_alone_and_chunk_size_do_not_change_results(a2c_batch, tmp_path):
+    """Seed k alone, in chunks of 3 blocks, equals seed k of the 8-seed run in chunks of 1.
+
+    One run checks both properties (each run compiles for seconds). 4 blocks in chunks of 3:
+    the second chunk runs past the end and must skip its extra block cleanly.
+    """
+    k = 3
+    alone_run = A2C_RUN | {"seed": k, "num_seeds": 1, "chunk_blocks": 3}
+    batch_trainer = Trainer(RunConfig(**A2C_RUN), build_config("a2c", "paper", A2C_OVERRIDES))
+    assert (batch_trainer.total_blocks, batch_trainer.chunk_blocks) == (4, 1)
+    alone = run(tmp_path, A2C_OVERRIDES, **alone_run)
+    summary, rows, params = a2c_batch
+    assert alone[0]["seeds"] == [k]
+    assert alone[0]["per_seed"][0] == summary["per_seed"][k]
+    assert alone[1] == seed_rows(rows, k)
+    # Parameters agree to float rounding only: XLA may order a batched matmul's sums differently.
+    single = jax.tree.map(lambda x: x[0], alone[2])
+    batched = jax.tree.map(lambda x: x[k], params)
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), single, batched
+    )

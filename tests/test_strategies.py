@@ -1,0 +1,138 @@
+"""ES strategies behind one ask / tell interface that maximises fitness: the paper's and evosax's."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evoac.cli import main
+from evoac.envs import EvoacError
+from evoac.es import EVOSAX_STRATEGIES, EvosaxES, make_strategy, strategy_names
+from evoac.registry import build_config
+
+NUM_DIMS = 6
+TARGET = jnp.linspace(-1.0, 1.0, NUM_DIMS)
+# The paper strategy is listed once by name; both of its variants are tested.
+VARIANTS = [("paper", "weighted"), ("paper", "best")] + [
+    (name, "weighted") for name in strategy_names() if name != "paper"
+]
+
+
+def build(name: str, selection: str = "weighted", population_size: int = 16, **kwargs):
+    return make_strategy(
+        name,
+        selection=selection,
+        population_size=population_size,
+        std=0.1,
+        learning_rate=0.05,
+        num_dims=NUM_DIMS,
+        **kwargs,
+    )
+
+
+def fitness_of(population: jax.Array) -> jax.Array:
+    """Higher is better: minus the squared distance to TARGET."""
+    return -jnp.sum((population - TARGET) ** 2, axis=-1)
+
+
+def run_strategy(strategy, key: jax.Array) -> dict:
+    """Everything the per-strategy tests check, in one jitted program (one compile each).
+
+    25 generations inside `lax.scan` from the origin; and, from the first state, one tell of
+    the same candidates with the true fitness and with its negation.
+    """
+
+    def generation(state, k):
+        ask_key, tell_key = jax.random.split(k)
+        population = strategy.ask(ask_key, state)
+        return strategy.tell(tell_key, state, population, fitness_of(population)), None
+
+    @jax.jit
+    def run(k):
+        init_key, ask_key, tell_key, scan_key = jax.random.split(k, 4)
+        state = strategy.init(init_key, jnp.zeros(NUM_DIMS))
+        population = strategy.ask(ask_key, state)
+        fitness = fitness_of(population)
+        told = strategy.tell(tell_key, state, population, fitness)
+        told_wrong = strategy.tell(tell_key, state, population, -fitness)
+        final, _ = jax.lax.scan(generation, state, jax.random.split(scan_key, 25))
+        out = {
+            "final_mean": strategy.mean(final),
+            "right_mean": strategy.mean(told),
+            "wrong_mean": strategy.mean(told_wrong),
+            "population": population,
+            "fitness": fitness,
+        }
+        if isinstance(strategy, EvosaxES):
+            out["best_solution"] = told.best_solution
+            out["best_fitness"] = told.best_fitness
+            # `EvosaxES.tell` replays `ask`'s state update with another key: must be harmless.
+            out["after_ask"] = [
+                strategy._es.ask(jax.random.PRNGKey(i), state, strategy.params)[1] for i in (1, 2)
+            ]
+        return out
+
+    return jax.tree.map(np.asarray, run(key))
+
+
+@pytest.mark.parametrize(("name", "selection"), VARIANTS, ids=[f"{n}-{s}" for n, s in VARIANTS])
+def test_strategy_runs_inside_scan_and_maximises(name, selection, key):
+    out = run_strategy(build(name, selection), key)
+    start = fitness_of(jnp.zeros(NUM_DIMS))
+    assert out["final_mean"].shape == (NUM_DIMS,)
+    assert np.all(np.isfinite(out["final_mean"]))
+    assert float(fitness_of(out["final_mean"])) > float(start)
+    if name in ("paper", "open_es", "cma_es", "snes", "pgpe"):
+        # A better candidate wins: the true fitness moves the mean up, its negation down.
+        assert float(fitness_of(out["right_mean"])) > float(start)
+        assert float(fitness_of(out["wrong_mean"])) < float(start)
+    if name != "paper":
+        # evosax minimises; the adapter negates, so evosax's best-so-far is our highest fitness.
+        best = int(np.argmax(out["fitness"]))
+        np.testing.assert_array_equal(out["best_solution"], out["population"][best])
+        assert float(out["best_fitness"]) == pytest.approx(-float(out["fitness"][best]))
+        one, two = out["after_ask"]
+        for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(two), strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_with_mean_recentres_an_evosax_strategy(key):
+    strategy = build("cma_es")
+    state = strategy.with_mean(strategy.init(key, jnp.zeros(NUM_DIMS)), TARGET)
+    np.testing.assert_array_equal(np.asarray(strategy.mean(state)), np.asarray(TARGET))
+    population = strategy.ask(key, state)
+    assert float(jnp.abs(population.mean(0) - TARGET).max()) < 0.1
+
+
+def test_strategy_std_and_lr_override_the_tuned_defaults(key):
+    spec = EVOSAX_STRATEGIES["snes"]
+    default = build("snes")
+    assert (default.std, default.learning_rate) == (spec.std, spec.learning_rate)
+    custom = build("snes", strategy_std=0.5, strategy_lr=0.2)
+    assert (custom.std, custom.learning_rate) == (0.5, 0.2)
+    np.testing.assert_allclose(np.asarray(custom.init(key, jnp.zeros(NUM_DIMS)).std), 0.5)
+
+
+def test_unknown_strategy_is_one_error_listing_the_valid_names():
+    with pytest.raises(EvoacError, match="unknown strategy 'nope'.*open_es.*cma_es"):
+        build("nope")
+    with pytest.raises(EvoacError, match="strategy='nope'.*expected one of paper, open_es"):
+        build_config("ea2c", overrides={"strategy": "nope"})
+
+
+def test_odd_population_for_an_antithetic_strategy_is_a_clear_error():
+    with pytest.raises(EvoacError, match="open_es cannot use population_size=7"):
+        build("open_es", population_size=7)
+
+
+def test_evosax_adapter_is_a_static_hashable_setting():
+    assert build("pgpe") == build("pgpe")
+    assert hash(build("pgpe")) == hash(build("pgpe"))
+    assert isinstance(build("pgpe"), EvosaxES)
+
+
+def test_cli_strategy_flag_needs_an_algorithm_with_a_strategy(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "a2c", "--strategy", "cma_es", "--quiet"])
+    assert exit_info.value.code == 2
+    assert "a2c has no ES strategy; --strategy applies to es" in capsys.readouterr().err
