@@ -20,10 +20,26 @@ from evoac.registry import build_config, get_entry
 from evoac.runner import RunConfig, train
 
 GRIDS: dict[str, dict[str, list]] = {
-    "a2c": {"actor_lr": [0.003, 0.01, 0.03], "critic_lr": [0.01, 0.03], "normalize_advantages": [False, True]},
-    "es": {"learning_rate": [0.001, 0.01, 0.03], "noise_std": [0.1, 0.3], "fitness_shaping": ["zscore", "centered_rank"]},
-    "es-best": {"noise_std": [0.1, 0.3, 1.0], "keep_parent": [False, True], "population_size": [20, 50]},
-    "vanilla-ea2c": {"actor_lr": [0.01, 0.03], "learning_rate": [0.001, 0.01], "es_update": ["weighted", "best"]},
+    "a2c": {
+        "actor_lr": [0.003, 0.01, 0.03],
+        "critic_lr": [0.01, 0.03],
+        "normalize_advantages": [False, True],
+    },
+    "es": {
+        "learning_rate": [0.001, 0.01, 0.03],
+        "noise_std": [0.1, 0.3],
+        "fitness_shaping": ["zscore", "centered_rank"],
+    },
+    "es-best": {
+        "noise_std": [0.1, 0.3, 1.0],
+        "keep_parent": [False, True],
+        "population_size": [20, 50],
+    },
+    "vanilla-ea2c": {
+        "actor_lr": [0.01, 0.03],
+        "learning_rate": [0.001, 0.01],
+        "es_update": ["weighted", "best"],
+    },
     "ea2c": {"population_size": [10, 20, 50], "a2c_episodes": [2, 5], "noise_std": [0.03, 0.1]},
 }
 SWEEP_FIRST_SEED = 1000
@@ -39,19 +55,30 @@ def score(summary: dict) -> tuple[float, float]:
 
 def sweep(algo: str, env: str, seeds: int) -> list[tuple[dict, dict]]:
     entry = get_entry(algo)
-    grid = {k: v for k, v in GRIDS[algo].items() if k in {f for f in entry.config_cls.__dataclass_fields__}}
+    grid = {
+        k: v
+        for k, v in GRIDS[algo].items()
+        if k in {f for f in entry.config_cls.__dataclass_fields__}
+    }
     results = []
     for values in itertools.product(*grid.values()):
         overrides = dict(zip(grid, values, strict=True))
         config = build_config(algo, "paper", overrides)
         run = RunConfig(
-            algo=algo, env_id=env, seed=SWEEP_FIRST_SEED, num_seeds=seeds,
-            max_episodes=entry.default_max_episodes, early_stop=True,
+            algo=algo,
+            env_id=env,
+            seed=SWEEP_FIRST_SEED,
+            num_seeds=seeds,
+            max_episodes=entry.default_max_episodes,
+            early_stop=True,
         )
         summary = train(run, config, progress=False)
         results.append((overrides, summary))
         censored, neg_solved = score(summary)
-        print(f"  {algo} {overrides}: censored first hit {censored:.0f}, solved {-neg_solved:.0%}", flush=True)
+        print(
+            f"  {algo} {overrides}: censored first hit {censored:.0f}, solved {-neg_solved:.0%}",
+            flush=True,
+        )
     return sorted(results, key=lambda r: score(r[1]))
 
 
@@ -75,9 +102,8 @@ def main() -> None:
         for overrides, summary in ranked:
             censored, _ = score(summary)
             agg = summary["aggregate"]
-            lines.append(
-                f"| `{overrides}` | {censored:.0f} | {agg['first_hit_rate']:.0%} | {agg['solved_rate']:.0%} |"
-            )
+            rates = f"{agg['first_hit_rate']:.0%} | {agg['solved_rate']:.0%}"
+            lines.append(f"| `{overrides}` | {censored:.0f} | {rates} |")
         lines.append(f"\nBest: `{ranked[0][0]}`. Sweep time {time.perf_counter() - start:.0f} s.\n")
         (out_dir / f"{algo}.md").write_text("\n".join(lines))
         print(f"  best: {ranked[0][0]}; wrote {out_dir / (algo + '.md')}", flush=True)

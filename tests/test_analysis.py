@@ -14,7 +14,11 @@ def test_iqm_matches_scipy_trimmed_mean():
 def test_bootstrap_ci_matches_scipy_with_the_same_generator():
     data = np.random.default_rng(1).normal(100, 20, size=50)
     expected = stats.bootstrap(
-        (data,), np.mean, confidence_level=0.95, n_resamples=2000, method="percentile",
+        (data,),
+        np.mean,
+        confidence_level=0.95,
+        n_resamples=2000,
+        method="percentile",
         rng=np.random.default_rng(0),
     ).confidence_interval
     lo, hi = analysis.bootstrap_ci(data)

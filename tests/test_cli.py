@@ -1,6 +1,9 @@
 """The real CLI in subprocesses: results files of `train`, one-line errors, `list`, `--help`.
 
-Each subprocess pays for importing JAX, so all of them start at once in one module fixture.
+Each subprocess pays seconds for importing JAX and gymnax, so the commands run concurrently in
+one module fixture, and the bad inputs run twice over: a few as their own `evoac` process (exit
+status of a real process), and all of them through `evoac.cli.main`, the console script's entry
+point, in one driver process.
 """
 
 import csv
@@ -35,6 +38,27 @@ BAD_INPUTS = {
     "gamma-not-float": (["a2c", "--set", "gamma=abc"], ["'abc'", "float"]),
 }
 
+# bad inputs that also run as a process of their own (argument parser, EvoacError, file system)
+OWN_PROCESS = ("unknown-algorithm", "seeds-not-int", "unwritable-out")
+
+DRIVER = """
+import contextlib, io, json, sys, traceback
+from evoac.cli import main
+results = {}
+for name, argv in json.loads(sys.argv[1]).items():
+    out, err, code = io.StringIO(), io.StringIO(), 0
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            main(argv)
+        except SystemExit as exit:
+            code = exit.code if isinstance(exit.code, int) else int(exit.code is not None)
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+    results[name] = [code, out.getvalue(), err.getvalue()]
+print(json.dumps(results))
+"""
+
 # the columns issue 2 lists for curves.csv
 CURVE_COLUMNS = (
     "seed", "iteration", "train_episodes", "train_steps", "return_mean", "return_max",
@@ -54,14 +78,19 @@ def cli(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cli")
     blocker = tmp / "a-regular-file"
     blocker.write_text("not a directory")
+    bad = {
+        name: ["train", *args, "--out", str(tmp / name)] for name, (args, _) in BAD_INPUTS.items()
+    }
+    bad["unwritable-out"] = ["train", "a2c", "--out", str(blocker / "run")]
     commands = {
         "train": EVOAC + TRAIN_ARGS + ["--out", str(tmp / "run")],
         "list": [SCRIPT, "list"],
         "help": EVOAC + ["train", "--help"],
-        "unwritable-out": EVOAC + ["train", "a2c", "--out", str(blocker / "run")],
+        "driver": [sys.executable, "-c", DRIVER, json.dumps(bad)],
+        "own-unknown-algorithm": [SCRIPT, *bad["unknown-algorithm"]],
+        "own-seeds-not-int": EVOAC + bad["seeds-not-int"],
+        "own-unwritable-out": EVOAC + bad["unwritable-out"],
     }
-    for name, (args, _) in BAD_INPUTS.items():
-        commands[name] = EVOAC + ["train", *args, "--out", str(tmp / name)]
 
     def execute(cmd):
         proc = subprocess.run(cmd, cwd=tmp, capture_output=True, text=True, timeout=300)
@@ -69,6 +98,9 @@ def cli(tmp_path_factory):
 
     with ThreadPoolExecutor(MAX_PARALLEL) as pool:  # `train` first: it is the longest
         results = dict(zip(commands, pool.map(execute, commands.values()), strict=True))
+    code, stdout, stderr = results.pop("driver")
+    assert code == 0, stderr
+    results |= {name: tuple(result) for name, result in json.loads(stdout).items()}
     results["tmp"] = tmp
     return results
 
@@ -156,9 +188,8 @@ def _leaves(tree):
         yield tree
 
 
-@pytest.mark.parametrize("name", [*BAD_INPUTS, "unwritable-out"])
-def test_bad_input_exits_2_with_one_line(cli, name):
-    code, stdout, stderr = cli[name]
+def check_bad_input(cli, name, result):
+    code, stdout, stderr = result
     assert code == 2, (stdout, stderr)
     assert "Traceback" not in stderr
     lines = stderr.strip().splitlines()
@@ -168,6 +199,16 @@ def test_bad_input_exits_2_with_one_line(cli, name):
         assert text in lines[0], (text, lines[0])
     if name != "unwritable-out":
         assert not (cli["tmp"] / name).exists(), "a bad run must not create its --out"
+
+
+@pytest.mark.parametrize("name", [*BAD_INPUTS, "unwritable-out"])
+def test_bad_input_exits_2_with_one_line(cli, name):
+    check_bad_input(cli, name, cli[name])
+
+
+@pytest.mark.parametrize("name", OWN_PROCESS)
+def test_bad_input_process_exits_2_with_one_line(cli, name):
+    check_bad_input(cli, name, cli[f"own-{name}"])
 
 
 def test_list_mentions_every_algorithm_env_and_preset(cli):

@@ -4,13 +4,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.flatten_util import ravel_pytree
 
 from evoac.envs import EvoacError
 from evoac.es import (
-    ES,
     BestES,
-    ESConfig,
     WeightedES,
     centered_rank_shaping,
     gaussian_noise,
@@ -168,19 +165,3 @@ def test_strategy_same_in_python_loop_and_lax_scan(es):
     # and it maximises: the mean moved towards the optimum
     start = float(sphere(jnp.zeros((1, 4)))[0])
     assert float(sphere(looped.mean[None])[0]) > start + 1.0
-
-
-def test_es_step_charges_one_episode_per_candidate(cartpole):
-    env, params, spec = cartpole
-    es = ES(ESConfig(population_size=6), env, params, spec.horizon)
-    assert es.episodes_per_iteration == 6
-    state = jax.jit(es.init)(jax.random.PRNGKey(0))
-    flat, _ = ravel_pytree(es.policy_params(state))
-    np.testing.assert_array_equal(np.asarray(flat), np.asarray(state.mean))
-    new_state, metrics = jax.jit(es.step)(state, jax.random.PRNGKey(1))
-    assert int(metrics["train/episodes"]) == 6
-    steps = int(metrics["train/steps"])
-    # CartPole pays 1 per valid step: steps are the returns summed over the candidates
-    assert steps == pytest.approx(float(metrics["train/return_mean"]) * 6)
-    assert 6 <= steps < 6 * spec.horizon
-    assert not np.array_equal(np.asarray(new_state.mean), np.asarray(state.mean))

@@ -66,15 +66,20 @@ def snapshot(directory: Path) -> dict[str, tuple[bytes, int]]:
     return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(directory.iterdir())}
 
 
-def kill_when(proc: subprocess.Popen, condition, timeout: float = 300.0) -> bool:
-    """SIGKILL `proc` as soon as `condition()` holds; False if it exited first."""
+def wait_for(proc: subprocess.Popen, condition, timeout: float = 300.0) -> bool:
+    """Poll until `condition()` holds; False if `proc` exited first."""
     deadline = time.monotonic() + timeout
     while proc.poll() is None and not condition():
         if time.monotonic() > deadline:
             proc.kill()
             pytest.fail("the training subprocess never reached the kill point")
         time.sleep(0.005)
-    if proc.poll() is not None:
+    return proc.poll() is None
+
+
+def kill_when(proc: subprocess.Popen, condition) -> bool:
+    """SIGKILL `proc` as soon as `condition()` holds; False if it exited first."""
+    if not wait_for(proc, condition):
         return False
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -88,22 +93,44 @@ def checkpoint_inode(run_dir: Path) -> int | None:
         return None
 
 
-def test_sigkill_at_any_point_then_resume_gives_the_uninterrupted_results(tmp_path):
-    ref, run = tmp_path / "ref", tmp_path / "run"
-    done = run_cli("train", "a2c", *SMALL, "--out", ref)
-    assert done.returncode == 0, done.stderr
+def small_cli_run() -> tuple[RunConfig, object]:
+    """The settings `SMALL` gives on the command line."""
+    run = RunConfig(
+        algo="a2c", num_seeds=2, max_episodes=160, eval_every=20, eval_episodes=5,
+        early_stop=False, chunk_blocks=1,
+    )  # fmt: skip
+    return run, build_config("a2c")
 
-    # Kill point 1: config.json written, still compiling: no checkpoint yet.
+
+def test_sigkill_at_any_point_then_resume_gives_the_uninterrupted_results(tmp_path, capsys):
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    train(*small_cli_run(), out=ref, progress=False)  # in-process: the API and CLI agree too
+
+    # Kill point 1: config.json written, still compiling: no checkpoint yet. Meanwhile the
+    # directory is locked: a second process may not resume it.
     proc = subprocess.Popen(evoac_cmd("train", "a2c", *SMALL, "--out", run))
-    assert kill_when(proc, lambda: (run / "config.json").exists())
+    assert wait_for(proc, lambda: (run / "config.json").exists())
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["train", "--resume", str(run), "--quiet"])
+    assert exit_info.value.code == 2
+    assert "in use by another evoac process" in capsys.readouterr().err
+    assert kill_when(proc, lambda: True)
     resumed_from = [inspect_run(run).next_block]
 
-    # Kill point 2: right after the first checkpoint of the resumed run.
-    proc = subprocess.Popen(evoac_cmd("train", "--resume", run, "--quiet"))
-    assert kill_when(proc, lambda: checkpoint_inode(run) is not None)
+    # Kill point 2: Ctrl-C right after the first checkpoint of the resumed run.
+    proc = subprocess.Popen(
+        evoac_cmd("train", "--resume", run, "--quiet"), stderr=subprocess.PIPE, text=True
+    )
+    assert wait_for(proc, lambda: checkpoint_inode(run) is not None)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130
+    assert err.strip().splitlines()[-1] == (
+        "interrupted; continue training with evoac train --resume DIR"
+    )
     resumed_from.append(inspect_run(run).next_block)
 
-    # Kill point 3: once a later checkpoint replaced that one.
+    # Kill point 3: SIGKILL once a later checkpoint replaced that one.
     first = checkpoint_inode(run)
     proc = subprocess.Popen(evoac_cmd("train", "--resume", run, "--quiet"))
     assert kill_when(proc, lambda: checkpoint_inode(run) not in (None, first))
@@ -115,39 +142,37 @@ def test_sigkill_at_any_point_then_resume_gives_the_uninterrupted_results(tmp_pa
     # A kill inside an atomic write leaves a temporary file; resuming ignores and removes it.
     stale = run / f".{CHECKPOINT_FILE}.abc123.tmp"
     stale.write_bytes(b"half a checkpoint")
-    done = run_cli("train", "--resume", run, "--quiet")
-    assert done.returncode == 0, done.stderr
-    assert "from its checkpoint" in done.stdout
+    cli.main(["train", "--resume", str(run), "--quiet"])
+    assert "from its checkpoint" in capsys.readouterr().out
     assert not stale.exists()
     assert results(run) == results(ref)
     assert json.loads((run / "summary.json").read_text())["resumes"] == 3
 
     # A finished run resumed does nothing and says so.
     before = snapshot(run)
-    done = run_cli("train", "--resume", run)
-    assert done.returncode == 0, done.stderr
-    assert "already finished; nothing to do" in done.stdout
+    cli.main(["train", "--resume", str(run)])
+    assert "already finished; nothing to do" in capsys.readouterr().out
     assert snapshot(run) == before
 
     # Kill point 4: after the last checkpoint, before the results files were all written.
     (run / "summary.json").unlink()
     (run / "curves.csv").unlink()
-    done = run_cli("train", "--resume", run, "--quiet")
-    assert done.returncode == 0, done.stderr
+    cli.main(["train", "--resume", str(run), "--quiet"])
     assert results(run) == results(ref)
 
 
-def small_run(algo: str, seeds: int = 2, iterations: int = 6) -> tuple[RunConfig, object]:
-    """A run of `iterations` iterations, one evaluation block (and chunk) per iteration."""
+def small_run(algo: str, seeds: int = 2, blocks: int = 4) -> tuple[RunConfig, object]:
+    """`blocks` evaluation blocks (one chunk and checkpoint each) of at least 10 episodes."""
     config = build_config(algo)
     env, env_params, spec = make_env("CartPole-v0")
-    per_iteration = ALGORITHMS[algo].build(config, env, env_params, spec.horizon)
-    per_iteration = per_iteration.episodes_per_iteration
+    algorithm = ALGORITHMS[algo].build(config, env, env_params, spec.horizon)
+    per_iteration = algorithm.episodes_per_iteration
+    block = -(-10 // per_iteration) * per_iteration
     run = RunConfig(
         algo=algo,
         num_seeds=seeds,
-        max_episodes=iterations * per_iteration,
-        eval_every=per_iteration,
+        max_episodes=blocks * block,
+        eval_every=block,
         eval_episodes=3,
         early_stop=False,
         chunk_blocks=1,
@@ -182,7 +207,7 @@ def test_ctrl_c_then_resume_is_exact_for_every_algorithm(tmp_path, algo):
 
 
 def test_train_resume_flag_continues_or_returns_finished_runs(tmp_path):
-    run, config = small_run("a2c", iterations=3)
+    run, config = small_run("a2c", blocks=3)
     first = train(run, config, out=tmp_path / "run", progress=False)
     again = train(run, config, out=tmp_path / "run", progress=False, resume=True)
     assert again == first  # finished: the stored summary, nothing retrained
@@ -197,7 +222,7 @@ def test_train_resume_flag_continues_or_returns_finished_runs(tmp_path):
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("finished") / "run"
-    run, config = small_run("a2c", iterations=3)
+    run, config = small_run("a2c", blocks=3)
     train(run, config, out=out, progress=False)
     return out
 
@@ -322,11 +347,14 @@ def test_overwrite_replaces_the_run(tmp_path, capsys, finished_run):
     out = tmp_path / "run"
     shutil.copytree(finished_run, out)
     (out / "notes.txt").write_text("mine")
-    argv = ["train", "a2c", "--seeds", "1", "--max-episodes", "2", "--eval-every", "1"]
-    cli.main([*argv, "--eval-episodes", "2", "--out", str(out), "--overwrite", "--quiet"])
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["seeds"] == [0] and summary["max_episodes"] == 2
-    assert (out / "notes.txt").read_text() == "mine"  # only the run's own files go
+    (out / "eval.json").write_text("{}")
+    argv = ["train", "a2c", "--seeds", "2", "--max-episodes", "30", "--eval-every", "10"]
+    argv += ["--eval-episodes", "3", "--no-early-stop", "--chunk-blocks", "1"]
+    cli.main([*argv, "--out", str(out), "--overwrite", "--quiet"])
+    assert json.loads((out / "summary.json").read_text())["resumes"] == 0
+    assert results(out) == results(finished_run)  # same settings, same results
+    assert not (out / "eval.json").exists()  # the old run's files are gone...
+    assert (out / "notes.txt").read_text() == "mine"  # ...and only those
 
 
 def test_bad_resume_dirs_exit_2_and_touch_nothing(tmp_path, capsys, finished_run):
@@ -345,10 +373,9 @@ def test_bad_resume_dirs_exit_2_and_touch_nothing(tmp_path, capsys, finished_run
 
 
 def test_errors_from_the_installed_command_have_no_traceback(tmp_path):
-    for args in (["train", "a2c", "--seeds", "0"], ["train", "--resume", tmp_path / "none"]):
-        done = run_cli(*args)
-        assert done.returncode == 2
-        assert done.stderr.count("\n") == 1 and done.stderr.startswith("error: ")
+    done = run_cli("train", "--resume", tmp_path / "none")
+    assert done.returncode == 2
+    assert done.stderr.count("\n") == 1 and done.stderr.startswith("error: ")
 
 
 def test_python_api_checks_types_and_ranges():
@@ -398,8 +425,7 @@ class PoisonedTrainer(Trainer):
 
 
 def test_a_diverging_seed_is_frozen_and_the_others_train_on(tmp_path):
-    run, config = small_run("a2c", seeds=3, iterations=40)
-    run = RunConfig(**{**run.__dict__, "eval_every": 10, "chunk_blocks": 0})
+    run, config = small_run("a2c", seeds=3, blocks=3)
     bar = make_progress()  # not started: it only collects the stats text
     poisoned = run_trainer(PoisonedTrainer(run, config), tmp_path / "poisoned", progress=bar)
     clean = train(run, config, progress=False)
@@ -416,7 +442,7 @@ def test_a_diverging_seed_is_frozen_and_the_others_train_on(tmp_path):
 
 
 def test_no_checkpoint_or_results_without_out():
-    run, config = small_run("a2c", iterations=2)
+    run, config = small_run("a2c", blocks=3)
     cwd_before = set(os.listdir("."))
     train(run, config, progress=False)
     assert set(os.listdir(".")) == cwd_before

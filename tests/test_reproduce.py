@@ -52,7 +52,9 @@ def test_plot_redraws_from_saved_results_only(small_reproduction, tmp_path):
     redraw = tmp_path / "redraw"
     result = subprocess.run(
         [sys.executable, "-m", "evoac.cli", "plot", str(out), "--out", str(redraw)],
-        capture_output=True, text=True, check=False,
+        capture_output=True,
+        text=True,
+        check=False,
     )
     assert result.returncode == 0, result.stderr
     assert (redraw / "table.csv").read_text() == (out / "table.csv").read_text()
@@ -68,8 +70,19 @@ def test_report_rejects_a_directory_that_is_not_a_run(tmp_path):
 
 def test_reproduce_rejects_an_unknown_preset_before_training(tmp_path):
     result = subprocess.run(
-        [sys.executable, "-m", "evoac.cli", "reproduce", "--preset", "nope", "--out", str(tmp_path / "r")],
-        capture_output=True, text=True, check=False,
+        [
+            sys.executable,
+            "-m",
+            "evoac.cli",
+            "reproduce",
+            "--preset",
+            "nope",
+            "--out",
+            str(tmp_path / "r"),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
     )
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1

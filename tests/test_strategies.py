@@ -1,4 +1,4 @@
-"""ES strategies behind one ask / tell interface that maximises fitness: the paper's and evosax's."""
+"""ES strategies, the paper's and evosax's, behind one ask / tell interface that maximises."""
 
 import jax
 import jax.numpy as jnp

@@ -91,7 +91,11 @@ def probability_of_improvement(
         ci = [estimate, estimate]
     else:
         result = stats.bootstrap(
-            (a, b), statistic, n_resamples=1000, method="percentile", vectorized=True,
+            (a, b),
+            statistic,
+            n_resamples=1000,
+            method="percentile",
+            vectorized=True,
             rng=np.random.default_rng(seed),
         )
         ci = [float(result.confidence_interval.low), float(result.confidence_interval.high)]

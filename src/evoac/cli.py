@@ -202,7 +202,9 @@ def reproduce(
     env: Annotated[str, typer.Option("--env", help="environment id")] = "CartPole-v0",
     seeds: Annotated[int, typer.Option(help="seeds per algorithm")] = 100,
     out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/reproduce"),
-    preset: Annotated[str, typer.Option(help="preset of every algorithm: paper or tuned")] = "paper",
+    preset: Annotated[
+        str, typer.Option(help="preset of every algorithm: paper or tuned")
+    ] = "paper",
     algos: Annotated[
         str, typer.Option(help="comma-separated algorithms")
     ] = "a2c,es,es-best,vanilla-ea2c,ea2c",
@@ -226,7 +228,9 @@ def reproduce(
 
 @app.command()
 def plot(
-    run_dirs: Annotated[list[Path], typer.Argument(help="results directories (or a reproduce directory)")],
+    run_dirs: Annotated[
+        list[Path], typer.Argument(help="results directories (or a reproduce directory)")
+    ],
     out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/plots"),
 ) -> None:
     """Redraw tables and figures from results files, without training."""
@@ -319,6 +323,22 @@ def render(
     )
 
 
+def _bad_parameter_message(err: Exception, argv: list[str] | None) -> str:
+    """Click's message for a badly typed value, with the value itself named."""
+    args = sys.argv[1:] if argv is None else argv
+    param = getattr(err, "param", None)
+    message = err.format_message().splitlines()[0]
+    if message.startswith("Invalid value for") and ": " in message:
+        message = message.split(": ", 1)[1]
+    for flag in getattr(param, "opts", []):
+        for i, arg in enumerate(args):
+            if arg == flag and i + 1 < len(args):
+                return f"{flag} {args[i + 1]!r} is not allowed: {message}"
+            if arg.startswith(flag + "="):
+                return f"{flag} {arg.split('=', 1)[1]!r} is not allowed: {message}"
+    return message
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: bad input gives one line on stderr and exit code 2, never a traceback."""
     try:
@@ -328,6 +348,9 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(2)
     except click_errors.NoArgsIsHelpError:
         sys.exit(0)
+    except click_errors.BadParameter as err:
+        print(f"error: {_bad_parameter_message(err, argv)}", file=sys.stderr)
+        sys.exit(2)
     except click_errors.UsageError as err:
         print(f"error: {err.format_message()}", file=sys.stderr)
         sys.exit(2)

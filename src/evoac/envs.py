@@ -6,6 +6,7 @@ CartPole with a 200-step limit: the paper's task.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -14,6 +15,27 @@ import gymnax
 import jax
 import jax.numpy as jnp
 from jax import custom_batching
+
+
+def _unroll_threefry_on_cpu() -> None:
+    """Lower JAX's threefry hash without its rolled 5-iteration loop on CPU too.
+
+    JAX rolls the hash into a `fori_loop` on CPU to save compile time, but inside an
+    environment loop that adds a nested while loop (with its own thunks and copies) to every
+    random draw of every step. Unrolled, the same bits come out, each step is cheaper and the
+    programs here even compile faster. A no-op if JAX's internals have moved.
+    """
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as threefry
+    except ImportError:  # pragma: no cover - depends on the JAX version
+        return
+    rule = getattr(threefry, "_threefry2x32_lowering_rule", None)
+    if rule is not None:
+        mlir.register_lowering(threefry.threefry2x32_p, rule, platform="cpu")
+
+
+_unroll_threefry_on_cpu()
 
 
 class EvoacError(ValueError):
@@ -101,7 +123,7 @@ class Trajectory(NamedTuple):
 PolicyFn = Callable[[jax.Array, jax.Array], jax.Array]
 """`policy(obs, key) -> action` for a single observation."""
 
-STEPS_PER_ITERATION = 4
+STEPS_PER_ITERATION = 1
 """Environment steps unrolled into one while-loop iteration: fewer loop round trips, at the
 cost of up to this many lock-step steps past the last episode's end."""
 
@@ -122,7 +144,40 @@ def _any_lane(x: jax.Array) -> jax.Array:
 @_any_lane.def_vmap
 def _any_lane_vmap(axis_size: int, in_batched: list[bool], x: jax.Array) -> tuple[jax.Array, bool]:
     (batched,) = in_batched
-    return (jnp.any(x, axis=0) if batched else x), False
+    # Call back in, so that an enclosing vmap (seeds around episodes) reduces its axis too.
+    return _any_lane(jnp.any(x, axis=0) if batched else x), False
+
+
+@functools.cache
+def _write_row(axis: int) -> Callable[[jax.Array, jax.Array, jax.Array], jax.Array]:
+    """`buffer` with `row` written at index `t` of `axis`, batched as a plain update-slice.
+
+    JAX batches `dynamic_update_slice` as a scatter, even for an index shared by every lane;
+    inside a rollout loop the index (the step counter) is shared, so the batched write stays a
+    single dynamic-update-slice over all lanes, one axis further in per enclosing vmap.
+    """
+
+    @custom_batching.custom_vmap
+    def write(buffer: jax.Array, row: jax.Array, t: jax.Array) -> jax.Array:
+        return jax.lax.dynamic_update_index_in_dim(buffer, row, t, axis)
+
+    @write.def_vmap
+    def _write_vmap(axis_size, in_batched, buffer, row, t):
+        buffer_batched, row_batched, t_batched = in_batched
+        if t_batched:  # lanes at different steps: JAX's own (scatter) batching
+            return jax.vmap(write.fun)(
+                *(
+                    x if b else jnp.broadcast_to(x, (axis_size, *jnp.shape(x)))
+                    for x, b in zip((buffer, row, t), in_batched, strict=True)
+                )
+            ), True
+        if not buffer_batched:
+            buffer = jnp.broadcast_to(buffer, (axis_size, *buffer.shape))
+        if not row_batched:
+            row = jnp.broadcast_to(row, (axis_size, *row.shape))
+        return _write_row(axis + 1)(buffer, row, t), True
+
+    return write
 
 
 def _episode_loop(

@@ -158,11 +158,14 @@ OPTIMIZERS: dict[str, Callable[[float], optax.GradientTransformation]] = {
 
 @dataclass(frozen=True)
 class EvosaxSpec:
-    """How evoac builds one evosax strategy, with defaults tuned on CartPole-v0.
+    """How evoac builds one evosax strategy, and its defaults.
 
-    `std` replaces evosax's initial std of 1.0 (far too wide for a policy network whose
-    weights are about 0.3). `learning_rate`, when given, builds the strategy's optimiser
-    with `OPTIMIZERS[optimizer]`; None keeps evosax's own optimiser, or the strategy has none.
+    `std` replaces evosax's initial std of 1.0, far too wide for a policy network whose
+    weights are about 0.3: 0.1, the paper's ES noise, for all. `learning_rate`, when given,
+    builds the strategy's optimiser with `OPTIMIZERS[optimizer]` (OpenAI-ES gets Adam, as in
+    Salimans et al., where evosax defaults to SGD); None keeps evosax's own optimiser, or the
+    strategy has none. open_es, cma_es, snes and pgpe were checked to learn
+    CartPole-v0 with these defaults; the others are only checked to run and to maximise.
     """
 
     evosax_name: str
@@ -178,17 +181,21 @@ EVOSAX_STRATEGIES: dict[str, EvosaxSpec] = {
     "snes": EvosaxSpec("SNES", "separable natural ES, adapts one std per weight", 0.1, 1.0),
     "pgpe": EvosaxSpec("PGPE", "PGPE, antithetic, ClipUp optimiser", 0.1, 0.03, "clipup"),
     "sep_cma_es": EvosaxSpec("Sep_CMA_ES", "separable (diagonal) CMA-ES", 0.1),
-    "simple_es": EvosaxSpec("SimpleES", "truncation-selection Gaussian ES", 0.1),
+    "simple_es": EvosaxSpec("SimpleES", "Rechenberg's simple ES, mean of the top half", 0.1),
     "ars": EvosaxSpec(
         "ARS", "augmented random search, top half of the directions", 0.1, 0.03, "adam"
     ),
     "asebo": EvosaxSpec("ASEBO", "ES with an adaptive gradient subspace", 0.1, 0.03, "adam"),
     "des": EvosaxSpec("DES", "discovered ES (meta-learned recombination)", 0.1),
-    "esmc": EvosaxSpec("ESMC", "ES with a mirrored-sampling control variate", 0.1, 0.03, "adam"),
-    "rm_es": EvosaxSpec("Rm_ES", "rank-m ES (low-rank covariance)", 0.1),
+    "esmc": EvosaxSpec("ESMC", "ES with meta-loss clipping", 0.1, 0.03, "adam"),
+    "rm_es": EvosaxSpec("Rm_ES", "rank-m ES (low-rank covariance), for small populations", 0.1),
     "les": EvosaxSpec("LES", "learned ES (meta-learned update, evosax checkpoint)", 0.1),
-    "hill_climbing": EvosaxSpec("HillClimbing", "keep the best of mean and samples", 0.1),
-    "simulated_annealing": EvosaxSpec("SimulatedAnnealing", "simulated annealing", 0.1),
+    "hill_climbing": EvosaxSpec(
+        "HillClimbing", "Gaussian hill climbing from the best point so far", 0.1
+    ),
+    "simulated_annealing": EvosaxSpec(
+        "SimulatedAnnealing", "simulated annealing with Metropolis acceptance", 0.1
+    ),
     "iamalgam_univariate": EvosaxSpec("iAMaLGaM_Univariate", "iAMaLGaM, diagonal", 0.1),
     "iamalgam_full": EvosaxSpec("iAMaLGaM_Full", "iAMaLGaM, full covariance", 0.1),
 }

@@ -13,7 +13,13 @@ import numpy as np  # noqa: E402
 
 from evoac.analysis import RunResults, mean_ci_band  # noqa: E402
 
-PAPER_FIGURES = {"a2c": "Fig. 11", "es": "Figs. 6, 12", "es-best": "Fig. 7", "vanilla-ea2c": "Fig. 13", "ea2c": "Figs. 9, 14"}
+PAPER_FIGURES = {
+    "a2c": "Fig. 11",
+    "es": "Figs. 6, 12",
+    "es-best": "Fig. 7",
+    "vanilla-ea2c": "Fig. 13",
+    "ea2c": "Figs. 9, 14",
+}
 
 
 def smooth(matrix: np.ndarray, window: int) -> np.ndarray:
@@ -24,7 +30,9 @@ def smooth(matrix: np.ndarray, window: int) -> np.ndarray:
     filled = np.where(valid, matrix, 0.0)
     kernel = np.ones(window)
     sums = np.apply_along_axis(lambda r: np.convolve(r, kernel)[: r.size], -1, filled)
-    counts = np.apply_along_axis(lambda r: np.convolve(r, kernel)[: r.size], -1, valid.astype(float))
+    counts = np.apply_along_axis(
+        lambda r: np.convolve(r, kernel)[: r.size], -1, valid.astype(float)
+    )
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(valid, sums / counts, np.nan)
 
@@ -40,10 +48,14 @@ def _x_axis(run: RunResults, x: str) -> tuple[np.ndarray, str]:
 
 
 def _threshold(ax, run: RunResults) -> None:
-    ax.axhline(run.summary["threshold"], color="black", linestyle="--", linewidth=1, label="threshold")
+    ax.axhline(
+        run.summary["threshold"], color="black", linestyle="--", linewidth=1, label="threshold"
+    )
 
 
-def learning_curve(run: RunResults, path: Path, x: str = "episodes", max_seed_lines: int = 100) -> Path:
+def learning_curve(
+    run: RunResults, path: Path, x: str = "episodes", max_seed_lines: int = 100
+) -> Path:
     """Return of the training episodes against `x`: seed mean, 95% CI band, faint seed lines."""
     returns = run.curves["return_mean"]
     window = _window(returns.shape[1])
@@ -61,8 +73,14 @@ def learning_curve(run: RunResults, path: Path, x: str = "episodes", max_seed_li
         if evaluated.any():
             eval_mean, _, _ = mean_ci_band(evals[:, evaluated])
             ax.plot(
-                xs[evaluated], eval_mean, color="tab:orange", linewidth=1.5, linestyle="-",
-                marker=".", markersize=3, label="evaluation of the current policy (mean)",
+                xs[evaluated],
+                eval_mean,
+                color="tab:orange",
+                linewidth=1.5,
+                linestyle="-",
+                marker=".",
+                markersize=3,
+                label="evaluation of the current policy (mean)",
             )
     _threshold(ax, run)
     paper = PAPER_FIGURES.get(run.algo, "")
@@ -90,7 +108,13 @@ def comparison(runs: Sequence[RunResults], path: Path, x: str = "episodes") -> P
         mean, lo, hi = mean_ci_band(smoothed)
         color = f"C{i}"
         ax.fill_between(xs, lo, hi, color=color, alpha=0.2)
-        ax.plot(xs, mean, color=color, linewidth=2, label=f"{run.algo} ({run.summary.get('preset', '')})")
+        ax.plot(
+            xs,
+            mean,
+            color=color,
+            linewidth=2,
+            label=f"{run.algo} ({run.summary.get('preset', '')})",
+        )
     if runs:
         _threshold(ax, runs[0])
         ax.set_title(f"All methods on {runs[0].summary['env']}: seed mean and 95% CI")
@@ -109,7 +133,11 @@ def first_hit_distribution(runs: Sequence[RunResults], path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7.2, 4.2), dpi=110)
     labels, data = [], []
     for run in runs:
-        values = [p["first_hit_episodes"] for p in run.summary["per_seed"] if p["first_hit_episodes"] is not None]
+        values = [
+            p["first_hit_episodes"]
+            for p in run.summary["per_seed"]
+            if p["first_hit_episodes"] is not None
+        ]
         rate = run.summary["aggregate"]["first_hit_rate"]
         labels.append(f"{run.algo}\n({rate:.0%} hit)")
         data.append(values if values else [np.nan])
@@ -117,10 +145,13 @@ def first_hit_distribution(runs: Sequence[RunResults], path: Path) -> Path:
     ax.set_xticks(range(1, len(labels) + 1), labels)
     rng = np.random.default_rng(0)
     for i, values in enumerate(data, start=1):
-        ax.scatter(i + rng.uniform(-0.15, 0.15, len(values)), values, s=6, alpha=0.5, color=f"C{i - 1}")
+        ax.scatter(
+            i + rng.uniform(-0.15, 0.15, len(values)), values, s=6, alpha=0.5, color=f"C{i - 1}"
+        )
     if runs:
+        first = runs[0].summary
         ax.set_title(
-            f"Training episodes to first hit (return {runs[0].summary['threshold']:g}) on {runs[0].summary['env']}"
+            f"Training episodes to first hit (return {first['threshold']:g}) on {first['env']}"
         )
     ax.set_ylabel("cumulative training episodes")
     ax.grid(alpha=0.3, axis="y")

@@ -110,7 +110,7 @@ register(
         preset_descriptions={
             "paper": "50 learners x 5 A2C episodes, best by mean return, noise std 0.1 on actors"
         },
-        default_max_episodes=10000,
+        default_max_episodes=5000,
         generational=True,
     )
 )

@@ -24,10 +24,24 @@ PAPER_FIRST_HIT = {"es": 1160, "a2c": 266, "vanilla-ea2c": 226}
 """Episodes to reach reward 200 on CartPole, mean of 100 runs (paper section 3.1.1)."""
 
 TABLE_COLUMNS = (
-    "algo", "preset", "env", "seeds", "first_hit_mean", "first_hit_median", "first_hit_iqm",
-    "first_hit_ci95_lo", "first_hit_ci95_hi", "first_hit_rate", "solved_mean", "solved_ci95_lo",
-    "solved_ci95_hi", "solved_rate", "iterations_to_first_hit_mean", "train_steps_total",
-    "wall_time_s", "paper_first_hit",
+    "algo",
+    "preset",
+    "env",
+    "seeds",
+    "first_hit_mean",
+    "first_hit_median",
+    "first_hit_iqm",
+    "first_hit_ci95_lo",
+    "first_hit_ci95_hi",
+    "first_hit_rate",
+    "solved_mean",
+    "solved_ci95_lo",
+    "solved_ci95_hi",
+    "solved_rate",
+    "iterations_to_first_hit_mean",
+    "train_steps_total",
+    "wall_time_s",
+    "paper_first_hit",
 )
 
 DEFINITIONS = (
@@ -172,11 +186,16 @@ def report(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Path]:
     _atomic_write(paths["comparisons.md"], comparisons_markdown(pairs))
     _atomic_write(
         paths["comparisons.csv"],
-        _csv(pairs, ("measure", "a", "b", "p_a_fewer_episodes", "ci95_lo", "ci95_hi", "mannwhitney_p")),
+        _csv(
+            pairs,
+            ("measure", "a", "b", "p_a_fewer_episodes", "ci95_lo", "ci95_hi", "mannwhitney_p"),
+        ),
     )
     for run in runs:
         tag = f"{run.algo}-{run.summary.get('preset', '')}"
-        paths[f"{tag}-episodes"] = plots.learning_curve(run, fig_dir / f"{tag}-episodes.png", "episodes")
+        paths[f"{tag}-episodes"] = plots.learning_curve(
+            run, fig_dir / f"{tag}-episodes.png", "episodes"
+        )
         paths[f"{tag}-iterations"] = plots.learning_curve(
             run, fig_dir / f"{tag}-iterations.png", "iterations"
         )
@@ -208,7 +227,8 @@ def reproduce(
     for entry in entries:
         if preset not in entry.presets:
             raise EvoacError(
-                f"preset {preset!r} is not defined for {entry.name}; it has: {', '.join(entry.presets)}"
+                f"preset {preset!r} is not defined for {entry.name}; "
+                f"it has: {', '.join(entry.presets)}"
             )
     out = prepare_out_dir(Path(out))
     runs_dir = prepare_out_dir(out / "runs")
@@ -240,7 +260,9 @@ def reproduce(
     return paths
 
 
-def _write_manifest(out: Path, env_id: str, preset: str, num_seeds: int, run_dirs: list[Path]) -> None:
+def _write_manifest(
+    out: Path, env_id: str, preset: str, num_seeds: int, run_dirs: list[Path]
+) -> None:
     from evoac.runner import _atomic_write
 
     manifest = {

@@ -16,6 +16,7 @@ solved (with `early_stop`), or if it diverges; the run ends when no seed is stil
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import hashlib
@@ -25,6 +26,7 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -59,6 +61,8 @@ class RunConfig:
 
 
 MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
+_COMPILED_CHUNKS: dict[tuple, Any] = {}  # (Trainer class, RunConfig, algo config) -> executable
+_COMPILED_CHUNKS_KEPT = 8
 
 
 class SeedCarry(struct.PyTreeNode):
@@ -78,7 +82,11 @@ class SeedCarry(struct.PyTreeNode):
 
 
 def _all_finite(tree: Any) -> jax.Array:
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    leaves = [
+        jnp.all(jnp.isfinite(x))
+        for x in jax.tree.leaves(tree)
+        if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
 
 
@@ -139,7 +147,9 @@ class Trainer:
         # Policy parameters and losses; other state (e.g. a parent fitness of -inf) may be infinite.
         finite = _all_finite(self.algorithm.policy_params(new_state)) & _all_finite(metrics)
         keep = active & finite
-        algo_state = jax.tree.map(lambda new, old: jnp.where(keep, new, old), new_state, carry.algo_state)
+        algo_state = jax.tree.map(
+            lambda new, old: jnp.where(keep, new, old), new_state, carry.algo_state
+        )
         diverging = active & ~finite
         episodes = jnp.where(active, metrics["train/episodes"], 0)
         steps = jnp.where(active, metrics["train/steps"], 0)
@@ -179,7 +189,8 @@ class Trainer:
         was_training = self._training(carry)
         carry, records = jax.lax.scan(self._iteration, carry, None, self.iterations_per_block)
         eval_return = self.evaluate(
-            self.algorithm.policy_params(carry.algo_state), jax.random.fold_in(carry.eval_key, block)
+            self.algorithm.policy_params(carry.algo_state),
+            jax.random.fold_in(carry.eval_key, block),
         )
         evaluated = was_training & ~carry.diverged
         eval_return = jnp.where(evaluated, eval_return, jnp.nan)
@@ -208,9 +219,26 @@ class Trainer:
         return jax.jit(jax.vmap(self.init_carry))(jnp.asarray(self.seeds, dtype=jnp.uint32))
 
     def compile(self, carries: SeedCarry) -> tuple[Any, float]:
-        start = time.perf_counter()
-        compiled = self._chunk_fn.lower(carries, jnp.int32(0)).compile()
-        return compiled, time.perf_counter() - start
+        """The compiled chunk and the seconds compiling took (0 when reused).
+
+        Trainers of the same class and settings build the same program, so a process compiles
+        it once (a run and its resumption, repeated runs in a notebook or a test suite).
+        """
+        key = (type(self), self.run, self.algo_config)
+        try:
+            compiled = _COMPILED_CHUNKS.pop(key, None)
+        except TypeError:  # a config with an unhashable field: no reuse
+            key, compiled = None, None
+        seconds = 0.0
+        if compiled is None:
+            start = time.perf_counter()
+            compiled = self._chunk_fn.lower(carries, jnp.int32(0)).compile()
+            seconds = time.perf_counter() - start
+        if key is not None:
+            _COMPILED_CHUNKS[key] = compiled  # most recently used last
+            while len(_COMPILED_CHUNKS) > _COMPILED_CHUNKS_KEPT:
+                _COMPILED_CHUNKS.pop(next(iter(_COMPILED_CHUNKS)))
+        return compiled, seconds
 
 
 @dataclass
@@ -256,10 +284,10 @@ class History:
 
     def mark_solved(self, seed: int, solve_score: float) -> None:
         for row in self.rows:
-            if row["seed"] == seed and row["eval_return_mean"] is not None:
-                if row["eval_return_mean"] >= solve_score:
-                    self.solved[seed] = row["train_episodes"]
-                    return
+            evaluated = row["seed"] == seed and row["eval_return_mean"] is not None
+            if evaluated and row["eval_return_mean"] >= solve_score:
+                self.solved[seed] = row["train_episodes"]
+                return
 
 
 def _atomic_write(path: Path, data: bytes | str) -> None:
@@ -292,14 +320,21 @@ def versions() -> dict[str, str]:
 
 
 CURVE_COLUMNS = (
-    "seed", "iteration", "train_episodes", "train_steps", "return_mean", "return_max",
+    "seed",
+    "iteration",
+    "train_episodes",
+    "train_steps",
+    "return_mean",
+    "return_max",
     "eval_return_mean",
 )
 
 
 def curves_csv(rows: list[dict], columns: tuple[str, ...] = CURVE_COLUMNS) -> str:
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n")
+    writer = csv.DictWriter(
+        buffer, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n"
+    )
     writer.writeheader()
     for row in sorted(rows, key=lambda r: (r["seed"], r["iteration"])):
         writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in columns})
@@ -384,7 +419,9 @@ def build_summary(
     }
 
 
-def save_results(out: Path, trainer: Trainer, carries: SeedCarry, history: History, summary: dict) -> None:
+def save_results(
+    out: Path, trainer: Trainer, carries: SeedCarry, history: History, summary: dict
+) -> None:
     policy = jax.vmap(trainer.algorithm.policy_params)(carries.algo_state)
     _atomic_write(out / "policy_params.msgpack", serialization.to_bytes(jax.device_get(policy)))
     rows, columns = history.rows, CURVE_COLUMNS
@@ -435,11 +472,10 @@ def _remove_stale_temps(out: Path) -> None:
             tmp.unlink(missing_ok=True)
 
 
-def claim_out_dir(out: Path, overwrite: bool = False) -> Path:
-    """Make `out` ready for a new run, or raise a one-line error and leave it untouched.
+def check_out_dir(out: Path, overwrite: bool = False) -> None:
+    """Raise a one-line error, touching nothing, if `out` cannot take a new run.
 
-    An `out` that already holds a run is refused unless `overwrite`, which removes that run's
-    files (and only those).
+    An `out` that already holds a run is refused unless `overwrite`.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -450,11 +486,32 @@ def claim_out_dir(out: Path, overwrite: bool = False) -> Path:
             f"--out {str(out)!r} already holds a run ({found[0]}); use --resume {out} to "
             "continue it, --overwrite to replace it, or another --out"
         )
-    prepare_out_dir(out)
-    for name in found:
-        (out / name).unlink(missing_ok=True)
-    _remove_stale_temps(out)
-    return out
+
+
+@contextlib.contextmanager
+def lock_run_dir(out: Path, label: str = "--out") -> Iterator[None]:
+    """Hold an advisory lock on the directory `out`: one evoac process per run directory.
+
+    The kernel drops it when the process ends, however it ends, so a killed run never leaves
+    a stale lock behind; no file is created.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no locking
+        yield
+        return
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise EvoacError(
+                f"{label} {str(out)!r} is in use by another evoac process; "
+                "wait for it to end or stop it first"
+            ) from None
+        yield
+    finally:
+        os.close(fd)
 
 
 @dataclass
@@ -684,18 +741,24 @@ def run_trainer(
         return _execute(trainer, None, record, progress, start)
     out = Path(out)
     if resume and _existing_run_files(out):
-        status = inspect_run(out, label="--out")
-        if config_digest(status.record) != config_digest(record):
-            raise EvoacError(
-                f"--out {str(out)!r} holds a run with other settings; use --overwrite to "
-                "replace it or another --out"
-            )
-        if status.finished:
-            return status.summary
-        return _execute(trainer, out, status.record, progress, start, from_checkpoint=True)
-    claim_out_dir(out, overwrite)
-    _atomic_write(out / "config.json", json.dumps(record, indent=2))
-    return _execute(trainer, out, record, progress, start)
+        with lock_run_dir(out, "--out"):
+            status = inspect_run(out, label="--out")
+            if config_digest(status.record) != config_digest(record):
+                raise EvoacError(
+                    f"--out {str(out)!r} holds a run with other settings; use --overwrite to "
+                    "replace it or another --out"
+                )
+            if status.finished:
+                return status.summary
+            return _execute(trainer, out, status.record, progress, start, from_checkpoint=True)
+    check_out_dir(out, overwrite)
+    prepare_out_dir(out)
+    with lock_run_dir(out, "--out"):
+        for name in _existing_run_files(out):  # --overwrite: the old run's files, only those
+            (out / name).unlink(missing_ok=True)
+        _remove_stale_temps(out)
+        _atomic_write(out / "config.json", json.dumps(record, indent=2))
+        return _execute(trainer, out, record, progress, start)
 
 
 def resume(out: Path, progress: Any = True) -> dict:
@@ -708,8 +771,12 @@ def resume(out: Path, progress: Any = True) -> dict:
     status = inspect_run(Path(out))
     if status.finished:
         return status.summary
-    trainer = Trainer(status.run, status.algo_config)
-    return _execute(trainer, status.out, status.record, progress, start, from_checkpoint=True)
+    with lock_run_dir(status.out, "--resume"):
+        status = inspect_run(status.out)  # again, under the lock: it may have ended meanwhile
+        if status.finished:
+            return status.summary
+        trainer = Trainer(status.run, status.algo_config)
+        return _execute(trainer, status.out, status.record, progress, start, from_checkpoint=True)
 
 
 def _execute(
@@ -804,10 +871,13 @@ class _progress:
         stats = (
             f"it {int(np.asarray(carries.iteration).max())} · eps {int(episodes.mean())}/seed · "
             f"return mean {np.mean(returns):.1f} max {np.max(maxima):.0f} · "
-            f"hit {hits}/{n} · solved {solved}/{n}" + (f" · diverged {diverged}" if diverged else "")
+            f"hit {hits}/{n} · solved {solved}/{n}"
+            + (f" · diverged {diverged}" if diverged else "")
         )
         # Seeds that stopped early count as done for the bar.
-        done = np.where(~np.asarray(jax.vmap(trainer._training)(carries)), trainer.run.max_episodes, episodes)
+        done = np.where(
+            ~np.asarray(jax.vmap(trainer._training)(carries)), trainer.run.max_episodes, episodes
+        )
         self.progress.update(self.task, completed=int(done.sum()), stats=stats)
 
     def __exit__(self, *exc):

@@ -1,0 +1,566 @@
+"""Throughput of evoac against its rollout ceiling, Stable-Baselines3 A2C and a numpy loop.
+
+    python benchmarks/throughput.py            # the full run (long: every algorithm, 1..1000 seeds)
+    python benchmarks/throughput.py --quick    # a couple of minutes, smaller budgets
+    python benchmarks/throughput.py --algos a2c,es --seeds 1,100 --reproduce
+
+Everything is measured in one run on this machine, and every configuration runs in a fresh
+Python process, so that peak memory (RSS) and whole-process time (interpreter start, imports,
+compilation, training, writing results) are honest. Env steps are *training* env steps, the
+runner's accounting: masked steps after an episode's end and evaluation episodes never count.
+
+- **ceiling**: vmapped gymnax rollouts of the algorithm's actor network, no learning, at the
+  algorithm's batch shape (seeds x episodes run side by side) for `horizon` steps with gymnax's
+  auto-reset, so every step computed is an env step (the most this batch shape can give).
+- **train-only**: `evoac.runner.train` of the algorithm's paper preset and default budget with
+  `early_stop` off and a single one-episode evaluation at the end: the same kind of work as
+  Stable-Baselines3's `learn`, which does not evaluate.
+- **default eval**: the same run with the runner's default evaluation (100 greedy episodes every
+  50 training episodes), as `evoac train` and `evoac reproduce` run it.
+- **SB3 A2C**: `A2C("MlpPolicy", "CartPole-v0", device="cpu")` with its defaults; its steps/s is
+  measured on a fixed number of steps, and its whole-process time for our amount of work is
+  its start-up plus our steps at its steady rate (its cost per step does not depend on the
+  policy).
+- **numpy A2C**: a single-seed numpy + Gymnasium loop of evoac's A2C (same networks, losses
+  and Adam), for reference.
+
+Writes benchmarks/RESULTS.md (or --out) and prints the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+QUICK_BUDGETS = {"a2c": 300, "es": 1000, "es-best": 1000, "vanilla-ea2c": 1020, "ea2c": 1000}
+TARGETS_TEXT = """\
+| target | measured | met |
+|---|---|---|
+"""
+
+
+# ---- workers: each runs in its own process and prints one JSON line --------------------------
+
+
+def _rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def worker_train(algo: str, seeds: int, budget: int, eval_mode: str) -> dict:
+    from evoac.registry import build_config
+    from evoac.runner import RunConfig, train
+
+    eval_every, eval_episodes = (50, 100) if eval_mode == "default" else (budget, 1)
+    run = RunConfig(
+        algo=algo,
+        num_seeds=seeds,
+        max_episodes=budget,
+        early_stop=False,
+        eval_every=eval_every,
+        eval_episodes=eval_episodes,
+    )
+    summary = train(run, build_config(algo, "paper"), progress=False)
+    return {
+        "wall_s": summary["wall_time_s"],
+        "compile_s": summary["compile_time_s"],
+        "train_steps": summary["train_steps_total"],
+        "train_episodes": int(sum(p["train_episodes"] for p in summary["per_seed"])),
+        "eval_episodes": summary["eval_episodes_total"],
+        "rss_mb": _rss_mb(),
+    }
+
+
+def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from evoac import networks
+    from evoac.envs import make_env
+    from evoac.registry import build_config, get_entry
+
+    env, env_params, spec = make_env("CartPole-v0")
+    config = build_config(algo, "paper")
+    algorithm = get_entry(algo).build(config, env, env_params, spec.horizon)
+    lanes = parallel_episodes(algo, config)
+    greedy = bool(getattr(config, "greedy_actions", False)) and algo in ("es", "es-best")
+    actor, horizon = algorithm.actor, spec.horizon
+    obs_dim = int(env.observation_space(env_params).shape[0])
+
+    def lane(params, key):
+        reset_key, policy_key, env_key = jax.random.split(key, 3)
+        obs, state = env.reset(reset_key, env_params)
+
+        def body(carry, t):
+            obs, state = carry
+            action = networks.act(actor, params, obs, jax.random.fold_in(policy_key, t), greedy)
+            obs, state, reward, *_ = env.step(jax.random.fold_in(env_key, t), state, action, env_params)
+            return (obs, state), reward
+
+        return jax.lax.scan(body, (obs, state), jnp.arange(horizon))[1].sum()
+
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds * lanes).reshape(seeds, lanes, 2)
+    params = jax.vmap(jax.vmap(lambda k: networks.init_params(actor, k, obs_dim)))(keys)
+    fn = jax.jit(jax.vmap(jax.vmap(lane)))
+    start = time.perf_counter()
+    compiled = fn.lower(params, keys).compile()
+    compile_s = time.perf_counter() - start
+    jax.block_until_ready(compiled(params, keys))
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(params, keys))
+        best = min(best, time.perf_counter() - start)
+    steps = seeds * lanes * horizon
+    return {"lanes": seeds * lanes, "steps": steps, "best_s": best, "steps_per_s": steps / best,
+            "compile_s": compile_s, "rss_mb": _rss_mb()}
+
+
+def worker_sb3(steps: int) -> dict:
+    start = time.perf_counter()
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    from stable_baselines3 import A2C
+
+    model = A2C("MlpPolicy", "CartPole-v0", device="cpu", seed=0, verbose=0)
+    setup_s = time.perf_counter() - start
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    learn_s = time.perf_counter() - start
+    return {"steps": steps, "setup_s": setup_s, "learn_s": learn_s,
+            "steps_per_s": steps / learn_s, "rss_mb": _rss_mb()}
+
+
+def worker_numpy(episodes: int) -> dict:
+    """evoac's A2C (paper preset) for one seed: numpy networks, Gymnasium CartPole-v0."""
+    import warnings
+
+    import gymnasium
+    import numpy as np
+
+    warnings.filterwarnings("ignore")
+    rng = np.random.default_rng(0)
+
+    def dense(n_in, n_out):  # flax's default: lecun-normal kernel, zero bias
+        return [rng.normal(0, np.sqrt(1.0 / n_in), (n_in, n_out)), np.zeros(n_out)]
+
+    actor = dense(4, 32) + dense(32, 2)
+    critic = dense(4, 10) + dense(10, 1)
+
+    def forward(p, x):
+        h = np.maximum(x @ p[0] + p[1], 0.0)
+        return h, h @ p[2] + p[3]
+
+    def backward(p, x, h, d_out):
+        dh = (d_out @ p[2].T) * (h > 0)
+        return [x.T @ dh, dh.sum(0), h.T @ d_out, d_out.sum(0)]
+
+    class Adam:
+        def __init__(self, params, lr):
+            self.lr, self.t = lr, 0
+            self.m = [np.zeros_like(q) for q in params]
+            self.v = [np.zeros_like(q) for q in params]
+
+        def step(self, params, grads):
+            self.t += 1
+            for i, g in enumerate(grads):
+                self.m[i] = 0.9 * self.m[i] + 0.1 * g
+                self.v[i] = 0.999 * self.v[i] + 0.001 * g * g
+                m_hat = self.m[i] / (1 - 0.9**self.t)
+                v_hat = self.v[i] / (1 - 0.999**self.t)
+                params[i] -= self.lr * m_hat / (np.sqrt(v_hat) + 1e-8)
+
+    actor_opt, critic_opt = Adam(actor, 0.01), Adam(critic, 0.01)
+    env = gymnasium.make("CartPole-v0")
+    start = time.perf_counter()
+    steps = 0
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=episode)
+        observations, actions, rewards = [], [], []
+        done = False
+        while not done:
+            _, logits = forward(actor, obs[None].astype(np.float64))
+            probs = np.exp(logits[0] - logits[0].max())
+            action = int(rng.random() < probs[1] / probs.sum())
+            observations.append(obs)
+            actions.append(action)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            rewards.append(reward)
+            done = terminated or truncated
+        steps += len(rewards)
+        x = np.asarray(observations, dtype=np.float64)
+        returns = np.zeros(len(rewards))
+        g = 0.0
+        for t in reversed(range(len(rewards))):
+            g = rewards[t] + 0.99 * g
+            returns[t] = g
+        n = len(rewards)
+        hc, values = forward(critic, x)
+        advantages = returns - values[:, 0]
+        ha, logits = forward(actor, x)
+        logits = logits - logits.max(1, keepdims=True)
+        probs = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+        onehot = np.eye(2)[actions]
+        d_logits = -(onehot - probs) * advantages[:, None] / n  # d/dlogits of -mean(A log pi)
+        actor_opt.step(actor, backward(actor, x, ha, d_logits))
+        d_values = (-2.0 * advantages / n)[:, None]  # d/dV of mean((G - V)^2)
+        critic_opt.step(critic, backward(critic, x, hc, d_values))
+    seconds = time.perf_counter() - start
+    return {"episodes": episodes, "steps": steps, "seconds": seconds,
+            "steps_per_s": steps / seconds, "rss_mb": _rss_mb()}
+
+
+def parallel_episodes(algo: str, config) -> int:
+    """Episodes one seed runs side by side: the batch shape of its rollouts."""
+    if algo == "a2c":
+        return config.episodes_per_update
+    if algo == "ea2c":
+        return config.population_size * config.episodes_per_update
+    return config.population_size  # es, es-best; vanilla-ea2c's ES generation dominates
+
+
+WORKERS = {"train": worker_train, "ceiling": worker_ceiling, "sb3": worker_sb3, "numpy": worker_numpy}
+
+
+# ---- orchestration --------------------------------------------------------------------------
+
+
+def run_worker(kind: str, *args, timeout: float | None = None) -> dict:
+    """Run one worker in a fresh interpreter; add its whole-process wall time and peak RSS."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, json.dumps(args)]
+    start = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        return {"error": f"timed out after {timeout:.0f} s"}
+    process_s = time.perf_counter() - start
+    if proc.returncode != 0:
+        return {"error": (err.strip().splitlines() or ["failed"])[-1][:200]}
+    result = json.loads(out.strip().splitlines()[-1])
+    result["process_s"] = process_s
+    return result
+
+
+def load_average() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def fmt(x: float | None, digits: int = 0) -> str:
+    if x is None:
+        return "–"
+    if abs(x) >= 1e6:
+        return f"{x / 1e6:.2f}M"
+    if abs(x) >= 1e4:
+        return f"{x / 1e3:.0f}k"
+    return f"{x:,.{digits}f}"
+
+
+def ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None or b == 0 else a / b
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="smaller budgets, seeds 1,10,100")
+    parser.add_argument("--algos", default=None, help="comma-separated [every registered]")
+    parser.add_argument("--seeds", default=None, help="comma-separated [1,10,100,1000]")
+    parser.add_argument("--reproduce", action="store_true", help="also time `evoac reproduce`")
+    parser.add_argument("--no-default-eval", action="store_true", help="skip the default-eval runs")
+    parser.add_argument("--out", type=Path, default=HERE / "RESULTS.md")
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("args", nargs="?", default="[]", help=argparse.SUPPRESS)
+    opts = parser.parse_args()
+    if opts.worker:
+        print(json.dumps(WORKERS[opts.worker](*json.loads(opts.args))))
+        return
+
+    from evoac.registry import ALGORITHMS
+
+    algos = opts.algos.split(",") if opts.algos else list(ALGORITHMS)
+    seeds_list = [int(s) for s in (opts.seeds or ("1,10,100" if opts.quick else "1,10,100,1000")).split(",")]
+    budgets = {a: (QUICK_BUDGETS.get(a, 1000) if opts.quick else ALGORITHMS[a].default_max_episodes) for a in algos}
+    sb3_steps = 3000 if opts.quick else 20000
+    started = time.strftime("%Y-%m-%d %H:%M:%S")
+    load_start = load_average()
+    t_start = time.perf_counter()
+
+    def log(msg: str) -> None:
+        print(f"[{time.perf_counter() - t_start:7.1f}s] {msg}", flush=True)
+
+    log(f"load average {load_start}; algorithms {algos}; seeds {seeds_list}")
+    sb3 = run_worker("sb3", sb3_steps)
+    log(f"SB3 A2C: {sb3}")
+    numpy_ref = run_worker("numpy", 100 if opts.quick else 300)
+    log(f"numpy A2C: {numpy_ref}")
+
+    rows = []
+    for algo in algos:
+        for seeds in seeds_list:
+            ceiling = run_worker("ceiling", algo, seeds, 3)
+            train = run_worker("train", algo, seeds, budgets[algo], "train-only")
+            row = {"algo": algo, "seeds": seeds, "budget": budgets[algo], "ceiling": ceiling, "train": train}
+            if seeds == 100 and not opts.no_default_eval:
+                row["default"] = run_worker("train", algo, seeds, budgets[algo], "default")
+            rows.append(row)
+            log(f"{algo} x{seeds}: {summarise(row, sb3)}")
+
+    reproduce = None
+    if opts.reproduce:
+        reproduce = time_reproduce(log)
+    load_end = load_average()
+    text = render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end, budgets)
+    opts.out.write_text(text)
+    print()
+    print(text)
+    log(f"wrote {opts.out}")
+
+
+def steady(run: dict) -> float | None:
+    if "error" in run:
+        return None
+    return run["train_steps"] / max(run["wall_s"] - run["compile_s"], 1e-9)
+
+
+def whole(run: dict) -> float | None:
+    if "error" in run:
+        return None
+    return run["train_steps"] / run["process_s"]
+
+
+def sb3_whole_seconds(sb3: dict, steps: int) -> float | None:
+    """SB3's whole-process time for `steps` env steps: its start-up plus steps at its rate."""
+    if "error" in sb3:
+        return None
+    startup = sb3["process_s"] - sb3["learn_s"]
+    return startup + steps / sb3["steps_per_s"]
+
+
+def whole_vs_sb3(run: dict, sb3: dict) -> float | None:
+    if "error" in run or "error" in sb3:
+        return None
+    return ratio(sb3_whole_seconds(sb3, run["train_steps"]), run["process_s"])
+
+
+def summarise(row: dict, sb3: dict) -> str:
+    t, c = row["train"], row["ceiling"]
+    if "error" in t:
+        return f"error: {t['error']}"
+    return (
+        f"{fmt(steady(t))} steps/s steady, {fmt(whole(t))} whole-process, compile {t['compile_s']:.1f} s, "
+        f"process {t['process_s']:.1f} s, RSS {t['rss_mb']:.0f} MB; ceiling {fmt(c.get('steps_per_s'))}; "
+        f"x SB3 {fmt(ratio(steady(t), sb3.get('steps_per_s')))}"
+    )
+
+
+def time_reproduce(log) -> dict:
+    import shutil
+    import tempfile
+
+    out = Path(tempfile.mkdtemp(prefix="evoac-bench-reproduce-"))
+    cmd = [sys.executable, "-m", "evoac.cli", "reproduce", "--seeds", "100", "--quiet", "--out", str(out)]
+    start = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    per_algo = {}
+    for summary in sorted(out.glob("runs/*/summary.json")):
+        s = json.loads(summary.read_text())
+        per_algo[s["algo"]] = {"wall_s": s["wall_time_s"], "compile_s": s["compile_time_s"]}
+    shutil.rmtree(out, ignore_errors=True)
+    result = {"seconds": seconds, "returncode": proc.returncode, "per_algo": per_algo}
+    log(f"evoac reproduce --seeds 100: {seconds:.1f} s (rc {proc.returncode})")
+    return result
+
+
+def render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end, budgets) -> str:
+    import jax
+
+    sb3_rate = sb3.get("steps_per_s")
+    lines = [
+        "# evoac throughput",
+        "",
+        f"Generated by `python benchmarks/throughput.py{' --quick' if opts.quick else ''}"
+        f"{' --reproduce' if opts.reproduce else ''}` on {started}: {cpu_name()}, "
+        f"{os.cpu_count()} cores, load average {load_start} at the start and {load_end} at the end "
+        f"(other jobs share this machine, so compare the ratios, which are measured in one run). "
+        f"JAX {jax.__version__}, Python {platform.python_version()}. CartPole-v0, paper presets, "
+        f"`early_stop` off, budgets {', '.join(f'{a} {b}' for a, b in budgets.items())} episodes per seed.",
+        "",
+        "Env steps are training env steps (masked steps and evaluation episodes never count). "
+        "*Steady* excludes compilation (the runner's `wall_time_s - compile_time_s`); "
+        "*whole-process* is from interpreter start to exit, in a fresh process. "
+        "The ceiling runs the same actor network with no learning at the same batch shape, "
+        "every lane stepping (with auto-reset) for the whole horizon.",
+        "",
+        "## References",
+        "",
+        "| system | env steps/s | notes |",
+        "|---|---:|---|",
+    ]
+    if "error" not in sb3:
+        lines.append(
+            f"| Stable-Baselines3 A2C (defaults, CPU) | {fmt(sb3_rate)} | {sb3['steps']} steps in "
+            f"{sb3['learn_s']:.1f} s; start-up {sb3['process_s'] - sb3['learn_s']:.1f} s; "
+            f"RSS {sb3['rss_mb']:.0f} MB |"
+        )
+    else:
+        lines.append(f"| Stable-Baselines3 A2C | – | {sb3['error']} |")
+    if "error" not in numpy_ref:
+        lines.append(
+            f"| numpy + Gymnasium loop of evoac's A2C, 1 seed | {fmt(numpy_ref['steps_per_s'])} | "
+            f"{numpy_ref['episodes']} episodes, {numpy_ref['steps']} steps in {numpy_ref['seconds']:.1f} s |"
+        )
+    else:
+        lines.append(f"| numpy A2C | – | {numpy_ref['error']} |")
+    lines += [
+        "",
+        "## Training throughput (train-only: one final evaluation, like SB3's `learn`)",
+        "",
+        "| algo | seeds | train env steps | steady steps/s | whole-process steps/s | compile s | "
+        "process s | peak RSS MB | ceiling steps/s | steady / ceiling | steady / SB3 | "
+        "whole-process / SB3 |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in rows:
+        t, c = row["train"], row["ceiling"]
+        if "error" in t:
+            lines.append(f"| {row['algo']} | {row['seeds']} | error: {t['error']} |" + " |" * 9)
+            continue
+        lines.append(
+            f"| {row['algo']} | {row['seeds']} | {t['train_steps']:,} | {fmt(steady(t))} | "
+            f"{fmt(whole(t))} | {t['compile_s']:.1f} | {t['process_s']:.1f} | {t['rss_mb']:.0f} | "
+            f"{fmt(c.get('steps_per_s'))} | {fmt_pct(ratio(steady(t), c.get('steps_per_s')))} | "
+            f"{fmt(ratio(steady(t), sb3_rate))}x | {fmt(whole_vs_sb3(t, sb3))}x |"
+        )
+    default_rows = [r for r in rows if "default" in r]
+    if default_rows:
+        lines += [
+            "",
+            "## With the default evaluation (100 greedy episodes every 50 training episodes)",
+            "",
+            "Evaluation episodes are not training steps, so they lower steps/s: this is what "
+            "`evoac train` and `evoac reproduce` pay.",
+            "",
+            "| algo | seeds | train env steps | eval episodes | steady steps/s | process s | "
+            "compile s | peak RSS MB | steady / SB3 | whole-process / SB3 | process s vs train-only |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for row in default_rows:
+            d, t = row["default"], row["train"]
+            if "error" in d:
+                lines.append(f"| {row['algo']} | {row['seeds']} | error: {d['error']} |" + " |" * 8)
+                continue
+            lines.append(
+                f"| {row['algo']} | {row['seeds']} | {d['train_steps']:,} | {d['eval_episodes']:,} | "
+                f"{fmt(steady(d))} | {d['process_s']:.1f} | {d['compile_s']:.1f} | {d['rss_mb']:.0f} | "
+                f"{fmt(ratio(steady(d), sb3_rate))}x | {fmt(whole_vs_sb3(d, sb3))}x | "
+                f"{fmt(ratio(d['process_s'], t.get('process_s')), 2)}x |"
+            )
+    growth = growth_rows(rows)
+    if growth:
+        lines += [
+            "",
+            "## Growth with seeds (train-only)",
+            "",
+            "| algo | seeds | process s | steady s | ratio of process s | ratio of steady s | "
+            "ratio of train env steps |",
+            "|---|---|---:|---:|---:|---:|---:|",
+        ]
+        lines += growth
+    if reproduce is not None:
+        per = ", ".join(f"{a} {v['wall_s']:.1f} s (compile {v['compile_s']:.1f})" for a, v in reproduce["per_algo"].items())
+        lines += [
+            "",
+            "## `evoac reproduce --seeds 100` (five algorithms, CartPole-v0, paper presets)",
+            "",
+            f"{reproduce['seconds']:.1f} s wall in total (exit code {reproduce['returncode']}); per run: {per}.",
+        ]
+    lines += ["", "## Targets", "", *targets(rows, sb3, reproduce)]
+    return "\n".join(lines) + "\n"
+
+
+def fmt_pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.0f}%"
+
+
+def growth_rows(rows: list[dict]) -> list[str]:
+    out = []
+    by_key = {(r["algo"], r["seeds"]): r["train"] for r in rows}
+    for algo in dict.fromkeys(r["algo"] for r in rows):
+        a, b = by_key.get((algo, 100)), by_key.get((algo, 1000))
+        if not a or not b or "error" in a or "error" in b:
+            continue
+        sa, sb = a["wall_s"] - a["compile_s"], b["wall_s"] - b["compile_s"]
+        out.append(
+            f"| {algo} | 100 -> 1000 | {a['process_s']:.1f} -> {b['process_s']:.1f} | "
+            f"{sa:.1f} -> {sb:.1f} | {b['process_s'] / a['process_s']:.2f}x | {sb / sa:.2f}x | "
+            f"{b['train_steps'] / a['train_steps']:.2f}x |"
+        )
+    return out
+
+
+def targets(rows: list[dict], sb3: dict, reproduce: dict | None) -> list[str]:
+    out = [TARGETS_TEXT.rstrip("\n")]
+    by_key = {(r["algo"], r["seeds"]): r for r in rows}
+
+    def add(name: str, value: str, ok: bool | None) -> None:
+        out.append(f"| {name} | {value} | {'–' if ok is None else ('yes' if ok else 'no')} |")
+
+    a2c = by_key.get(("a2c", 100))
+    if a2c and "error" not in a2c["train"]:
+        r = ratio(steady(a2c["train"]), sb3.get("steps_per_s"))
+        add("A2C x100 steady >= 1000x SB3 A2C", f"{fmt(r)}x", None if r is None else r >= 1000)
+        r = whole_vs_sb3(a2c["train"], sb3)
+        add("A2C x100 whole-process >= 500x SB3 A2C", f"{fmt(r)}x", None if r is None else r >= 500)
+    for (algo, seeds), row in by_key.items():
+        if seeds != 100 or "error" in row["train"]:
+            continue
+        r = ratio(steady(row["train"]), row["ceiling"].get("steps_per_s"))
+        add(f"{algo} x100 >= 40% of the ceiling", fmt_pct(r), None if r is None else r >= 0.4)
+    for (algo, seeds), row in by_key.items():
+        if seeds != 100 or "error" in row["train"]:
+            continue
+        c = row["train"]["compile_s"]
+        add(f"{algo} compile < 5 s", f"{c:.1f} s", c < 5)
+    for (algo, seeds), row in by_key.items():
+        if seeds != 100 or "error" in row["train"]:
+            continue
+        rss = row["train"]["rss_mb"]
+        add(f"{algo} x100 peak RSS < 2 GB", f"{rss:.0f} MB", rss < 2048)
+    for algo in dict.fromkeys(a for a, _ in by_key):
+        a, b = by_key.get((algo, 100)), by_key.get((algo, 1000))
+        if not a or not b or "error" in a["train"] or "error" in b["train"]:
+            continue
+        g = b["train"]["process_s"] / a["train"]["process_s"]
+        add(f"{algo} 1000 seeds <= 12x the time of 100 seeds", f"{g:.2f}x", g <= 12)
+    if reproduce is not None:
+        add("`evoac reproduce` (5 x 100 seeds) < 60 s", f"{reproduce['seconds']:.1f} s", reproduce["seconds"] < 60)
+    return out
+
+
+if __name__ == "__main__":
+    main()
