@@ -1,6 +1,7 @@
 """The hybrids: vanilla E-A2C and evolutionary A2C (accounting, selection, spawning, learning)."""
 
 import csv
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -111,31 +112,31 @@ def test_ea2c_a2c_episodes_must_fill_whole_updates(cartpole):
 # ---- evolutionary A2C: selection and spawning ---------------------------------------------------
 
 
-class Compiled:
-    """An algorithm with its `init`, `next_generation` and `step` jitted once (tests share them)."""
-
-    def __init__(self, algo):
-        self.algo = algo
-        self.init = jax.jit(algo.init)
-        self.step = jax.jit(algo.step)
-        if hasattr(algo, "next_generation"):
-            self.next_generation = jax.jit(algo.next_generation)
-
-
-def make_ea2c(cartpole, **overrides) -> Compiled:
+def make_ea2c(cartpole, **overrides) -> EvolutionaryA2C:
     env, env_params, spec = cartpole
     config = EA2CConfig(population_size=4, a2c_episodes=1, **overrides)
-    return Compiled(EvolutionaryA2C(config, env, env_params, spec.horizon))
+    return EvolutionaryA2C(config, env, env_params, spec.horizon)
 
 
 @pytest.fixture(scope="module")
 def ea2c_paper(cartpole):
-    return make_ea2c(cartpole, noise_std=0.1)
+    """The paper strategy with 4 members, its initial state and its jitted next_generation."""
+    algo = make_ea2c(cartpole, noise_std=0.1)
+    return algo, jax.jit(algo.init)(jax.random.PRNGKey(0)), jax.jit(algo.next_generation)
 
 
-def distinct_members(compiled, key):
-    """A state and a 'trained' population whose members all differ (actor, critic, Adam)."""
-    state = compiled.init(key)
+def distinct_members(ea2c_paper, algo=None):
+    """A state for `algo` and a 'trained' population whose members all differ.
+
+    Every config here has the same learners, so the paper's initial state serves all of them;
+    only a distribution strategy needs its own strategy state.
+    """
+    _, state, _ = ea2c_paper
+    if algo is not None and algo.config.strategy != "paper":
+        flat = ravel_pytree(state.parent.actor_params)[0]
+        state = state.replace(
+            strategy_state=jax.jit(algo.strategy.init)(jax.random.PRNGKey(5), flat)
+        )
 
     def shift(x):
         if not jnp.issubdtype(x.dtype, jnp.floating):
@@ -146,25 +147,28 @@ def distinct_members(compiled, key):
 
 
 @pytest.mark.parametrize("strategy", ["paper", "snes"])
-def test_selection_picks_the_argmax_member_and_elitism_keeps_it(
-    cartpole, ea2c_paper, strategy, key
-):
-    compiled = ea2c_paper if strategy == "paper" else make_ea2c(cartpole, strategy=strategy)
-    state, trained = distinct_members(compiled, key)
+def test_selection_picks_the_argmax_member_and_elitism_keeps_it(cartpole, ea2c_paper, strategy):
+    if strategy == "paper":
+        algo, _, next_generation = ea2c_paper
+    else:
+        algo = make_ea2c(cartpole, strategy=strategy)
+        next_generation = jax.jit(algo.next_generation)
+    state, trained = distinct_members(ea2c_paper, algo)
     fitness = jnp.array([10.0, 30.0, 20.0, 5.0])
-    new = compiled.next_generation(state, trained, fitness, jax.random.PRNGKey(1))
+    new = next_generation(state, trained, fitness, jax.random.PRNGKey(1))
     assert_trees_equal(new.parent, member(trained, 1))
     assert float(new.parent_fitness) == 30.0
     assert_trees_equal(member(new.members, 0), new.parent)
-    assert_trees_equal(compiled.algo.policy_params(new), member(trained, 1).actor_params)
+    assert_trees_equal(algo.policy_params(new), member(trained, 1).actor_params)
     for i in range(1, 4):
         assert trees_differ(member(new.members, i).actor_params, new.parent.actor_params)
 
 
-def test_noise_touches_only_the_actor(ea2c_paper, key):
-    state, trained = distinct_members(ea2c_paper, key)
+def test_noise_touches_only_the_actor(ea2c_paper):
+    _, _, next_generation = ea2c_paper
+    state, trained = distinct_members(ea2c_paper)
     fitness = jnp.array([1.0, 2.0, 4.0, 3.0])
-    new = ea2c_paper.next_generation(state, trained, fitness, jax.random.PRNGKey(1))
+    new = next_generation(state, trained, fitness, jax.random.PRNGKey(1))
     parent = member(trained, 2)
     for i in range(1, 4):
         child = member(new.members, i)
@@ -175,10 +179,10 @@ def test_noise_touches_only_the_actor(ea2c_paper, key):
         assert float(jnp.std(noise)) == pytest.approx(0.1, rel=0.2)
 
 
-def test_without_elitism_every_member_is_a_noisy_copy(cartpole, key):
-    compiled = make_ea2c(cartpole, elitism=False)
-    state, trained = distinct_members(compiled, key)
-    new = compiled.next_generation(state, trained, jnp.arange(4.0), jax.random.PRNGKey(1))
+def test_without_elitism_every_member_is_a_noisy_copy(cartpole, ea2c_paper):
+    algo = make_ea2c(cartpole, elitism=False)
+    state, trained = distinct_members(ea2c_paper, algo)
+    new = jax.jit(algo.next_generation)(state, trained, jnp.arange(4.0), jax.random.PRNGKey(1))
     for i in range(4):
         assert trees_differ(member(new.members, i).actor_params, new.parent.actor_params)
 
@@ -194,10 +198,10 @@ def test_fitness_by_selection_metric(cartpole):
         np.testing.assert_allclose(np.asarray(fitness), values)
 
 
-def test_ea2c_step_trains_every_member_then_selects(ea2c_paper, key):
-    state = ea2c_paper.init(key)
-    new, metrics = ea2c_paper.step(state, jax.random.PRNGKey(3))
-    assert int(metrics["train/episodes"]) == ea2c_paper.algo.episodes_per_iteration
+def test_ea2c_step_trains_every_member_then_selects(ea2c_paper):
+    algo, state, _ = ea2c_paper
+    new, metrics = jax.jit(algo.step)(state, jax.random.PRNGKey(3))
+    assert int(metrics["train/episodes"]) == algo.episodes_per_iteration
     assert float(metrics["ea2c/fitness_best"]) == float(new.parent_fitness)
     assert float(new.parent_fitness) >= float(metrics["ea2c/fitness_mean"])
     assert_trees_equal(member(new.members, 0), new.parent)
@@ -208,37 +212,19 @@ def test_ea2c_step_trains_every_member_then_selects(ea2c_paper, key):
 # ---- vanilla E-A2C -----------------------------------------------------------------------------
 
 
-def test_vanilla_jump_moves_the_actor_only_and_keeps_or_resets_adam(cartpole, key):
-    env, env_params, spec = cartpole
-    keep, reset = (
-        VanillaEA2C(
-            build_config("vanilla-ea2c", overrides={"adam_on_jump": mode}),
-            env,
-            env_params,
-            spec.horizon,
-        )
-        for mode in ("keep", "reset")
-    )
-    learner = jax.jit(keep.init)(key).learner
-    learner, _ = jax.jit(keep.a2c.step)(learner, jax.random.PRNGKey(1))  # Adam moments != 0
-    target = jax.tree.map(lambda x: x + 0.5, learner.actor_params)
-    for algo in (keep, reset):
-        jumped = algo.jump(learner, target)
-        assert_trees_equal(jumped.actor_params, target)
-        assert_trees_equal(jumped.critic_params, learner.critic_params)
-        assert_trees_equal(jumped.critic_opt_state, learner.critic_opt_state)
-    assert_trees_equal(keep.jump(learner, target).actor_opt_state, learner.actor_opt_state)
-    fresh = reset.a2c.actor_opt.init(target)
-    assert_trees_equal(reset.jump(learner, target).actor_opt_state, fresh)
-    assert trees_differ(fresh, learner.actor_opt_state)
-
-
-def test_vanilla_step_is_es_then_a2c_and_spawns_from_the_a2c_actor(cartpole, key):
+@pytest.fixture(scope="module")
+def vanilla_step(cartpole):
+    """A vanilla E-A2C (best ES update, population 4) before and after one jitted step."""
     env, env_params, spec = cartpole
     config = build_config("vanilla-ea2c", overrides={"population_size": 4, "es_update": "best"})
     algo = VanillaEA2C(config, env, env_params, spec.horizon)
-    state = jax.jit(algo.init)(key)
+    state = jax.jit(algo.init)(jax.random.PRNGKey(0))
     new, metrics = jax.jit(algo.step)(state, jax.random.PRNGKey(2))
+    return algo, state, new, metrics
+
+
+def test_vanilla_step_is_es_then_a2c_and_spawns_from_the_a2c_actor(vanilla_step):
+    algo, state, new, metrics = vanilla_step
     es_result = algo.strategy.mean(new.strategy_state)
     start = ravel_pytree(state.learner.actor_params)[0]
     after = ravel_pytree(new.learner.actor_params)[0]
@@ -250,6 +236,26 @@ def test_vanilla_step_is_es_then_a2c_and_spawns_from_the_a2c_actor(cartpole, key
     assert int(metrics["train/episodes"]) == algo.episodes_per_iteration == 4 + 1
     assert "losses/policy" in metrics
     assert_trees_equal(algo.policy_params(new), new.learner.actor_params)
+    # The critic is A2C's: the ES left it alone, the A2C update moved it.
+    assert trees_differ(new.learner.critic_params, state.learner.critic_params)
+
+
+def test_vanilla_jump_moves_the_actor_only_and_keeps_or_resets_adam(cartpole, vanilla_step):
+    env, env_params, spec = cartpole
+    keep, _, new, _ = vanilla_step
+    config = dataclasses.replace(keep.config, adam_on_jump="reset")
+    reset = VanillaEA2C(config, env, env_params, spec.horizon)
+    learner = new.learner  # after one A2C update: Adam moments are nonzero
+    target = jax.tree.map(lambda x: x + 0.5, learner.actor_params)
+    for algo in (keep, reset):
+        jumped = algo.jump(learner, target)
+        assert_trees_equal(jumped.actor_params, target)
+        assert_trees_equal(jumped.critic_params, learner.critic_params)
+        assert_trees_equal(jumped.critic_opt_state, learner.critic_opt_state)
+    assert_trees_equal(keep.jump(learner, target).actor_opt_state, learner.actor_opt_state)
+    fresh = reset.a2c.actor_opt.init(target)
+    assert_trees_equal(reset.jump(learner, target).actor_opt_state, fresh)
+    assert trees_differ(fresh, learner.actor_opt_state)
 
 
 # ---- learning (CartPole-v0, default budgets) ---------------------------------------------------

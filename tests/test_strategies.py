@@ -35,37 +35,43 @@ def fitness_of(population: jax.Array) -> jax.Array:
     return -jnp.sum((population - TARGET) ** 2, axis=-1)
 
 
-def run_strategy(strategy, key: jax.Array) -> dict:
-    """Everything the per-strategy tests check, in one jitted program (one compile each).
+REQUIRED = ("paper", "open_es", "cma_es", "snes", "pgpe")
 
-    25 generations inside `lax.scan` from the origin; and, from the first state, one tell of
-    the same candidates with the true fitness and with its negation.
+
+def run_strategy(name: str, strategy, key: jax.Array) -> dict:
+    """Everything the per-strategy test checks, in one jitted program (one compile each).
+
+    25 generations inside `lax.scan` from the origin, recording the first one; for the
+    required strategies also the first generation told the negated fitness.
     """
 
     def generation(state, k):
         ask_key, tell_key = jax.random.split(k)
         population = strategy.ask(ask_key, state)
-        return strategy.tell(tell_key, state, population, fitness_of(population)), None
+        fitness = fitness_of(population)
+        state = strategy.tell(tell_key, state, population, fitness)
+        return state, (population, fitness, state)
 
     @jax.jit
     def run(k):
-        init_key, ask_key, tell_key, scan_key = jax.random.split(k, 4)
+        init_key, scan_key = jax.random.split(k)
         state = strategy.init(init_key, jnp.zeros(NUM_DIMS))
-        population = strategy.ask(ask_key, state)
-        fitness = fitness_of(population)
-        told = strategy.tell(tell_key, state, population, fitness)
-        told_wrong = strategy.tell(tell_key, state, population, -fitness)
-        final, _ = jax.lax.scan(generation, state, jax.random.split(scan_key, 25))
+        keys = jax.random.split(scan_key, 25)
+        final, (populations, fitnesses, states) = jax.lax.scan(generation, state, keys)
+        first = jax.tree.map(lambda x: x[0], states)
         out = {
             "final_mean": strategy.mean(final),
-            "right_mean": strategy.mean(told),
-            "wrong_mean": strategy.mean(told_wrong),
-            "population": population,
-            "fitness": fitness,
+            "first_mean": strategy.mean(first),
+            "population": populations[0],
+            "fitness": fitnesses[0],
         }
+        if name in REQUIRED:
+            tell_key = jax.random.split(keys[0])[1]
+            wrong = strategy.tell(tell_key, state, populations[0], -fitnesses[0])
+            out["wrong_mean"] = strategy.mean(wrong)
         if isinstance(strategy, EvosaxES):
-            out["best_solution"] = told.best_solution
-            out["best_fitness"] = told.best_fitness
+            out["best_solution"] = first.best_solution
+            out["best_fitness"] = first.best_fitness
             # `EvosaxES.tell` replays `ask`'s state update with another key: must be harmless.
             out["after_ask"] = [
                 strategy._es.ask(jax.random.PRNGKey(i), state, strategy.params)[1] for i in (1, 2)
@@ -77,14 +83,14 @@ def run_strategy(strategy, key: jax.Array) -> dict:
 
 @pytest.mark.parametrize(("name", "selection"), VARIANTS, ids=[f"{n}-{s}" for n, s in VARIANTS])
 def test_strategy_runs_inside_scan_and_maximises(name, selection, key):
-    out = run_strategy(build(name, selection), key)
+    out = run_strategy(name, build(name, selection), key)
     start = fitness_of(jnp.zeros(NUM_DIMS))
     assert out["final_mean"].shape == (NUM_DIMS,)
     assert np.all(np.isfinite(out["final_mean"]))
     assert float(fitness_of(out["final_mean"])) > float(start)
-    if name in ("paper", "open_es", "cma_es", "snes", "pgpe"):
+    if name in REQUIRED:
         # A better candidate wins: the true fitness moves the mean up, its negation down.
-        assert float(fitness_of(out["right_mean"])) > float(start)
+        assert float(fitness_of(out["first_mean"])) > float(start)
         assert float(fitness_of(out["wrong_mean"])) < float(start)
     if name != "paper":
         # evosax minimises; the adapter negates, so evosax's best-so-far is our highest fitness.
@@ -97,10 +103,10 @@ def test_strategy_runs_inside_scan_and_maximises(name, selection, key):
 
 
 def test_with_mean_recentres_an_evosax_strategy(key):
-    strategy = build("cma_es")
+    strategy = build("snes")
     state = strategy.with_mean(strategy.init(key, jnp.zeros(NUM_DIMS)), TARGET)
     np.testing.assert_array_equal(np.asarray(strategy.mean(state)), np.asarray(TARGET))
-    population = strategy.ask(key, state)
+    population = jax.jit(strategy.ask)(key, state)
     assert float(jnp.abs(population.mean(0) - TARGET).max()) < 0.1
 
 

@@ -23,13 +23,14 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from evoac import networks
+from evoac import exploration, networks
 from evoac.config import option
 from evoac.envs import Trajectory, env_dims, rollout
+from evoac.exploration import ObsNormSettings
 
 
 @dataclass(frozen=True)
-class A2CConfig:
+class A2CConfig(ObsNormSettings):
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     critic_hidden: tuple[int, ...] = option((10,), "critic hidden layer sizes (paper: 10)", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
@@ -85,8 +86,11 @@ class A2C:
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, self.num_actions = env_dims(env, env_params)
-        self.actor = networks.make_actor(config.actor_hidden, self.num_actions, config.activation)
-        self.critic = networks.make_critic(config.critic_hidden, config.activation)
+        norm = (config.obs_norm, config.obs_norm_clip)
+        self.actor = networks.make_actor(
+            config.actor_hidden, self.num_actions, config.activation, *norm
+        )
+        self.critic = networks.make_critic(config.critic_hidden, config.activation, *norm)
         self.actor_opt = self._optimizer(config.actor_lr)
         self.critic_opt = self._optimizer(config.critic_lr)
         self.episodes_per_iteration = config.episodes_per_update
@@ -182,14 +186,26 @@ class A2C:
         }
         return new_state, metrics
 
+    def with_obs_stats(self, state: A2CState, stats: Any) -> A2CState:
+        """`state` with the observation statistics of actor and critic (shared) replaced."""
+        return state.replace(
+            actor_params=exploration.set_obs_stats(state.actor_params, stats),
+            critic_params=exploration.set_obs_stats(state.critic_params, stats),
+        )
+
     def step(self, state: A2CState, key: jax.Array) -> tuple[A2CState, dict]:
         batch = self.sample_episodes(state.actor_params, key, self.config.episodes_per_update)
+        stats = exploration.get_obs_stats(state.actor_params)
         state, metrics = self.update(state, batch)
+        if self.config.obs_norm:  # the update used the statistics the batch was sampled with
+            moments = exploration.batch_moments(batch.obs, batch.valid)
+            state = self.with_obs_stats(state, exploration.update_obs_stats(stats, moments))
         returns = batch.episode_return
         metrics |= {
             "train/return_mean": returns.mean(),
             "train/return_max": returns.max(),
             "train/episodes": jnp.int32(returns.shape[0]),
             "train/steps": batch.length.sum(),
+            "explore/final_obs": exploration.final_observations(batch.next_obs, batch.valid),
         }
         return state, metrics

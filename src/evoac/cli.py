@@ -211,6 +211,9 @@ def reproduce(
     max_episodes: Annotated[
         int | None, typer.Option(help="budget per seed [each algorithm's default]")
     ] = None,
+    overwrite: Annotated[
+        bool, typer.Option(help="retrain runs already in --out (default: reuse or resume them)")
+    ] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
 ) -> None:
     """Train the paper's five systems and write tables, comparisons and figures."""
@@ -221,7 +224,9 @@ def reproduce(
     if max_episodes is not None and max_episodes < 1:
         raise EvoacError(f"--max-episodes {max_episodes} is not allowed; expected >= 1")
     names = [a.strip() for a in algos.split(",") if a.strip()]
-    paths = run_reproduce(env, seeds, out, preset, names, max_episodes, progress=not quiet)
+    paths = run_reproduce(
+        env, seeds, out, preset, names, max_episodes, progress=not quiet, overwrite=overwrite
+    )
     print((out / "table.md").read_text())
     print(f"figures and tables: {out} ({len(paths)} files)")
 

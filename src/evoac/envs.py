@@ -123,10 +123,6 @@ class Trajectory(NamedTuple):
 PolicyFn = Callable[[jax.Array, jax.Array], jax.Array]
 """`policy(obs, key) -> action` for a single observation."""
 
-STEPS_PER_ITERATION = 1
-"""Environment steps unrolled into one while-loop iteration: fewer loop round trips, at the
-cost of up to this many lock-step steps past the last episode's end."""
-
 
 @custom_batching.custom_vmap
 def _any_lane(x: jax.Array) -> jax.Array:
@@ -186,44 +182,21 @@ def _episode_loop(
     policy: PolicyFn,
     key: jax.Array,
     horizon: int,
-    record: Callable[[Any, jax.Array, tuple], Any],
+    record: Callable[..., Any],
     init_acc: Any,
 ) -> Any:
     """Step one episode in a `while_loop` that stops when it (under vmap: every lane) ended.
 
     Step `t` draws the policy key `fold_in(policy_key, t)` and the environment key
     `fold_in(env_key, t)`, so a lane's episode does not depend on when the loop stops.
-    `record(acc, t, step)` folds each step into the accumulator; `step` is
-    `(obs, action, reward, valid, terminated, truncated, next_obs)` with invalid steps masked.
+    `record(acc, t, valid, obs, action, reward, terminated, truncated, next_obs)` folds each
+    step into the accumulator; it must ignore the steps that are not `valid`. A finished lane
+    keeps stepping (lock-step work that is masked away) rather than paying for a select of its
+    whole environment state at every step.
     """
     reset_key, run_key = jax.random.split(key)
     policy_key, env_key = jax.random.split(run_key)
     obs, state = env.reset_env(reset_key, env_params)
-    k = STEPS_PER_ITERATION
-
-    def one_step(t, obs, state, done, acc):
-        action = policy(obs, jax.random.fold_in(policy_key, t))
-        next_obs, next_state, reward, terminated, _ = env.step_env(
-            jax.random.fold_in(env_key, t), state, action, env_params
-        )
-        truncated = env.is_truncated(next_state, env_params) & ~terminated
-        valid = ~done & (t < horizon)
-        zero = jnp.zeros_like
-        step = (
-            jnp.where(valid, obs, zero(obs)),
-            jnp.where(valid, action, zero(action)),
-            jnp.where(valid, reward, zero(reward)),
-            valid,
-            terminated & valid,
-            truncated & valid,
-            jnp.where(valid, next_obs, zero(next_obs)),
-        )
-        acc = record(acc, t, step)
-        # A finished lane keeps its last state: lock-step work, but no drifting physics.
-        obs = jnp.where(valid, next_obs, obs)
-        state = jax.tree.map(lambda new, old: jnp.where(valid, new, old), next_state, state)
-        done = done | (valid & (terminated | truncated)) | (t + 1 >= horizon)
-        return obs, state, done, acc
 
     def cond(carry):
         t, _, _, done, _ = carry
@@ -231,9 +204,13 @@ def _episode_loop(
 
     def body(carry):
         t, obs, state, done, acc = carry
-        for i in range(k):
-            obs, state, done, acc = one_step(t + i, obs, state, done, acc)
-        return t + k, obs, state, done, acc
+        action = policy(obs, jax.random.fold_in(policy_key, t))
+        next_obs, state, reward, terminated, _ = env.step_env(
+            jax.random.fold_in(env_key, t), state, action, env_params
+        )
+        truncated = env.is_truncated(state, env_params) & ~terminated
+        acc = record(acc, t, ~done, obs, action, reward, terminated, truncated, next_obs)
+        return t + 1, next_obs, state, done | terminated | truncated, acc
 
     carry = (jnp.int32(0), obs, state, jnp.bool_(False), init_acc)
     return jax.lax.while_loop(cond, body, carry)[-1]
@@ -248,22 +225,45 @@ def rollout(
     zero everywhere, `valid` False, never counted. The loop stops once the episode (under
     vmap: every episode of the batch) has ended, so the masked tail costs nothing.
     """
-    padded = -(-horizon // STEPS_PER_ITERATION) * STEPS_PER_ITERATION
     obs, state = jax.eval_shape(env.reset_env, key, env_params)
     action = jax.eval_shape(policy, obs, key)
-    step_out = jax.eval_shape(lambda s, a: env.step_env(key, s, a, env_params), state, action)
-    reward = step_out[2]
-    shapes = (obs, action, reward, jnp.bool_(0), jnp.bool_(0), jnp.bool_(0), obs)
-    buffers = tuple(jnp.zeros((padded, *x.shape), x.dtype) for x in shapes)
+    reward = jax.eval_shape(lambda s, a: env.step_env(key, s, a, env_params), state, action)[2]
+    buffers = tuple(jnp.zeros((horizon, *x.shape), x.dtype) for x in (obs, action, reward))
+    # Only what varies along the episode is written per step; the flags and next_obs follow
+    # from the length, how the episode ended, and its last observation.
+    init = (buffers, jnp.int32(0), jnp.bool_(False), jnp.bool_(False), jnp.zeros_like(obs))
 
-    def record(acc, t, step):
-        return tuple(
-            jax.lax.dynamic_update_index_in_dim(buf, x, t, 0)
-            for buf, x in zip(acc, step, strict=True)
+    def record(acc, t, valid, obs, action, reward, terminated, truncated, next_obs):
+        buffers, length, term_end, trunc_end, last_obs = acc
+        rows = (obs, action, reward)
+        buffers = tuple(
+            _write_row(0)(buf, jnp.where(valid, x, jnp.zeros_like(x)), t)
+            for buf, x in zip(buffers, rows, strict=True)
+        )
+        return (
+            buffers,
+            length + valid,
+            term_end | (valid & terminated),
+            trunc_end | (valid & truncated),
+            jnp.where(valid, next_obs, last_obs),
         )
 
-    buffers = _episode_loop(env, env_params, policy, key, horizon, record, buffers)
-    return Trajectory(*(buf[:horizon] for buf in buffers))
+    acc = _episode_loop(env, env_params, policy, key, horizon, record, init)
+    (obs_buf, action_buf, reward_buf), length, term_end, trunc_end, last_obs = acc
+    steps = jnp.arange(horizon)
+    valid = steps < length
+    last = steps == length - 1
+    shifted = jnp.concatenate([obs_buf[1:], jnp.zeros_like(obs_buf[:1])])
+    next_obs = jnp.where(last[:, None], last_obs, shifted * (valid & ~last)[:, None])
+    return Trajectory(
+        obs=obs_buf,
+        actions=action_buf,
+        rewards=reward_buf,
+        valid=valid,
+        terminated=last & term_end,
+        truncated=last & trunc_end,
+        next_obs=next_obs,
+    )
 
 
 def episode_returns(
@@ -275,14 +275,12 @@ def episode_returns(
     without storing its trajectory.
     """
 
-    def one(k):
-        def record(acc, t, step):
-            ret, length = acc
-            _, _, reward, valid, *_ = step
-            return ret + reward, length + valid
+    def record(acc, t, valid, obs, action, reward, *_):
+        ret, length = acc
+        return ret + jnp.where(valid, reward, jnp.zeros_like(reward)), length + valid
 
-        return _episode_loop(
-            env, env_params, policy, k, horizon, record, (jnp.float32(0.0), jnp.int32(0))
-        )
+    def one(k):
+        init = (jnp.float32(0.0), jnp.int32(0))
+        return _episode_loop(env, env_params, policy, k, horizon, record, init)
 
     return jax.vmap(one)(jax.random.split(key, num_episodes))

@@ -34,9 +34,10 @@ from evosax.core.optimizer import clipup
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from evoac import networks
+from evoac import exploration, networks
 from evoac.config import option
 from evoac.envs import EvoacError, env_dims, episode_returns
+from evoac.exploration import EpisodeSummary, ExplorationSettings, NoveltySearch
 
 
 def zscore_shaping(fitness: jax.Array) -> jax.Array:
@@ -330,8 +331,12 @@ def make_strategy(
 
 
 @dataclass(frozen=True)
-class ESSettings:
-    """The ES settings every ES-based algorithm shares; `ESConfig` adds the paper variant."""
+class ESSettings(ExplorationSettings):
+    """The ES settings every ES-based algorithm shares; `ESConfig` adds the paper variant.
+
+    The exploration options (observation normalisation, novelty search) are documented in
+    `evoac.exploration`.
+    """
 
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
@@ -369,16 +374,34 @@ class ESConfig(ESSettings):
     )
 
 
+class ESState(struct.PyTreeNode):
+    strategy: Any
+    obs_stats: Any = None  # running observation statistics (obs_norm), else None
+    archive: Any = None  # novelty archive (novelty_weight > 0), else None
+
+
 class ES:
-    """Evolution strategy on the actor: one episode per candidate, fitness = its return."""
+    """Evolution strategy on the actor: one episode per candidate, fitness = its return.
+
+    With the exploration options, the fitness mixes return and novelty ranks and the
+    candidates' observations update the running statistics the actor normalises with (the
+    strategy only ever sees the trainable parameters).
+    """
 
     def __init__(self, config: ESConfig, env: Any, env_params: Any, horizon: int):
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, self.num_actions = env_dims(env, env_params)
-        self.actor = networks.make_actor(config.actor_hidden, self.num_actions, config.activation)
+        self.actor = networks.make_actor(
+            config.actor_hidden,
+            self.num_actions,
+            config.activation,
+            config.obs_norm,
+            config.obs_norm_clip,
+        )
+        self.novelty = NoveltySearch.from_settings(config)
         template = networks.init_params(self.actor, jax.random.PRNGKey(0), self.obs_dim)
-        flat, self.unravel = ravel_pytree(template)
+        flat, self.unravel = ravel_pytree(exploration.trainable(template))
         self.num_dims = flat.shape[0]
         self.strategy = make_strategy(
             config.strategy,
@@ -396,41 +419,84 @@ class ES:
         )
         self.episodes_per_iteration = config.population_size
 
-    def init(self, key: jax.Array) -> Any:
-        actor_key, strategy_key = jax.random.split(key)
-        flat, _ = ravel_pytree(networks.init_params(self.actor, actor_key, self.obs_dim))
-        return self.strategy.init(strategy_key, flat)
+    @property
+    def explores(self) -> bool:
+        """Whether candidate episodes must report observations (for normalisation or novelty)."""
+        return self.config.obs_norm or self.novelty.enabled
 
-    def policy_params(self, state: Any) -> Any:
-        return self.unravel(self.strategy.mean(state))
+    def init(self, key: jax.Array) -> ESState:
+        actor_key, strategy_key = jax.random.split(key)
+        variables = networks.init_params(self.actor, actor_key, self.obs_dim)
+        flat, _ = ravel_pytree(exploration.trainable(variables))
+        return ESState(
+            strategy=self.strategy.init(strategy_key, flat),
+            obs_stats=exploration.get_obs_stats(variables),
+            archive=self.novelty.init(self.obs_dim),
+        )
+
+    def actor_variables(self, flat: jax.Array, obs_stats: Any) -> Any:
+        """The actor's variables: unravelled parameters and the statistics (if any)."""
+        return exploration.set_obs_stats(self.unravel(flat), obs_stats)
+
+    def policy_params(self, state: ESState) -> Any:
+        return self.actor_variables(self.strategy.mean(state.strategy), state.obs_stats)
 
     def evaluate_candidates(
-        self, population: jax.Array, key: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
-        """One episode per candidate; returns `(returns, lengths)`, each `[population]`."""
+        self, population: jax.Array, key: jax.Array, obs_stats: Any = None
+    ) -> EpisodeSummary:
+        """One episode per candidate, acting on observations normalised by `obs_stats`.
+
+        Returns and lengths are `[population]`; final observations and observation moments
+        are only collected when an exploration option needs them (else None).
+        """
 
         def one(flat, k):
-            params = self.unravel(flat)
+            params = self.actor_variables(flat, obs_stats)
 
             def policy(obs, pk):
                 return networks.act(self.actor, params, obs, pk, greedy=self.config.greedy_actions)
 
+            if self.explores:
+                summary = exploration.episode_summaries(
+                    self.env, self.env_params, policy, k, self.horizon, 1
+                )
+                return jax.tree.map(lambda x: x[0], summary)
             returns, lengths = episode_returns(
                 self.env, self.env_params, policy, k, self.horizon, 1
             )
-            return returns[0], lengths[0]
+            return EpisodeSummary(returns[0], lengths[0], None, None)
 
         return jax.vmap(one)(population, jax.random.split(key, population.shape[0]))
 
-    def step(self, state: Any, key: jax.Array) -> tuple[Any, dict]:
+    def explore(
+        self, obs_stats: Any, archive: Any, episodes: EpisodeSummary
+    ) -> tuple[jax.Array, Any, Any, dict]:
+        """`(fitness, obs_stats, archive, metrics)` from the candidates' episodes.
+
+        The fitness is the return, or its mix with novelty; the statistics take in the
+        candidates' observations (after the episodes, which acted on the old ones).
+        """
+        fitness, archive, metrics = self.novelty.fitness(
+            archive, episodes.returns, episodes.final_obs
+        )
+        if self.config.obs_norm:
+            moments = exploration.reduce_moments(episodes.moments)
+            obs_stats = exploration.update_obs_stats(obs_stats, moments)
+        return fitness, obs_stats, archive, metrics
+
+    def step(self, state: ESState, key: jax.Array) -> tuple[ESState, dict]:
         ask_key, eval_key, tell_key = jax.random.split(key, 3)
-        population = self.strategy.ask(ask_key, state)
-        returns, lengths = self.evaluate_candidates(population, eval_key)
-        state = self.strategy.tell(tell_key, state, population, returns)
+        population = self.strategy.ask(ask_key, state.strategy)
+        episodes = self.evaluate_candidates(population, eval_key, state.obs_stats)
+        fitness, obs_stats, archive, explore_metrics = self.explore(
+            state.obs_stats, state.archive, episodes
+        )
+        strategy_state = self.strategy.tell(tell_key, state.strategy, population, fitness)
         metrics = {
-            "train/return_mean": returns.mean(),
-            "train/return_max": returns.max(),
+            "train/return_mean": episodes.returns.mean(),
+            "train/return_max": episodes.returns.max(),
             "train/episodes": jnp.int32(population.shape[0]),
-            "train/steps": lengths.sum(),
+            "train/steps": episodes.lengths.sum(),
+            **explore_metrics,
         }
-        return state, metrics
+        return ESState(strategy_state, obs_stats, archive), metrics

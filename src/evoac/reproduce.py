@@ -213,11 +213,14 @@ def reproduce(
     max_episodes: int | None = None,
     early_stop: bool = False,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict[str, Path]:
     """Train every algorithm with `preset` on `env_id`, then `report` into `out`.
 
     Each run lands in `out/runs/ALGO-PRESET`. `early_stop` is off by default so that every
     seed's learning curve covers the whole budget (first hit and solved do not depend on it).
+    A run already in `out` with the same settings is reused (finished) or resumed (killed);
+    `overwrite` retrains it.
     """
     from evoac.registry import build_config
     from evoac.runner import RunConfig, make_progress, prepare_out_dir, train
@@ -248,7 +251,14 @@ def reproduce(
                 early_stop=early_stop,
             )
             run_dir = runs_dir / f"{entry.name}-{preset}"
-            train(run, build_config(entry.name, preset), out=run_dir, progress=bar or False)
+            train(
+                run,
+                build_config(entry.name, preset),
+                out=run_dir,
+                progress=bar or False,
+                overwrite=overwrite,
+                resume=not overwrite,
+            )
             run_dirs.append(run_dir)
             if bar is not None:
                 bar.advance(overall)
