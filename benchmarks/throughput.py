@@ -102,7 +102,9 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
         def body(carry, t):
             obs, state = carry
             action = networks.act(actor, params, obs, jax.random.fold_in(policy_key, t), greedy)
-            obs, state, reward, *_ = env.step(jax.random.fold_in(env_key, t), state, action, env_params)
+            obs, state, reward, *_ = env.step(
+                jax.random.fold_in(env_key, t), state, action, env_params
+            )
             return (obs, state), reward
 
         return jax.lax.scan(body, (obs, state), jnp.arange(horizon))[1].sum()
@@ -120,24 +122,40 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
         jax.block_until_ready(compiled(params, keys))
         best = min(best, time.perf_counter() - start)
     steps = seeds * lanes * horizon
-    return {"lanes": seeds * lanes, "steps": steps, "best_s": best, "steps_per_s": steps / best,
-            "compile_s": compile_s, "rss_mb": _rss_mb()}
+    return {
+        "lanes": seeds * lanes,
+        "steps": steps,
+        "best_s": best,
+        "steps_per_s": steps / best,
+        "compile_s": compile_s,
+        "rss_mb": _rss_mb(),
+    }
 
 
-def worker_sb3(steps: int) -> dict:
+def worker_sb3(steps: int, threads: int) -> dict:
+    """SB3 A2C with its defaults; `threads` torch threads (0: torch's default)."""
     start = time.perf_counter()
     import warnings
 
     warnings.filterwarnings("ignore")
+    import torch
     from stable_baselines3 import A2C
 
+    if threads:
+        torch.set_num_threads(threads)
     model = A2C("MlpPolicy", "CartPole-v0", device="cpu", seed=0, verbose=0)
     setup_s = time.perf_counter() - start
     start = time.perf_counter()
     model.learn(total_timesteps=steps)
     learn_s = time.perf_counter() - start
-    return {"steps": steps, "setup_s": setup_s, "learn_s": learn_s,
-            "steps_per_s": steps / learn_s, "rss_mb": _rss_mb()}
+    return {
+        "steps": steps,
+        "threads": torch.get_num_threads(),
+        "setup_s": setup_s,
+        "learn_s": learn_s,
+        "steps_per_s": steps / learn_s,
+        "rss_mb": _rss_mb(),
+    }
 
 
 def worker_numpy(episodes: int) -> dict:
@@ -215,8 +233,13 @@ def worker_numpy(episodes: int) -> dict:
         d_values = (-2.0 * advantages / n)[:, None]  # d/dV of mean((G - V)^2)
         critic_opt.step(critic, backward(critic, x, hc, d_values))
     seconds = time.perf_counter() - start
-    return {"episodes": episodes, "steps": steps, "seconds": seconds,
-            "steps_per_s": steps / seconds, "rss_mb": _rss_mb()}
+    return {
+        "episodes": episodes,
+        "steps": steps,
+        "seconds": seconds,
+        "steps_per_s": steps / seconds,
+        "rss_mb": _rss_mb(),
+    }
 
 
 def parallel_episodes(algo: str, config) -> int:
@@ -228,17 +251,30 @@ def parallel_episodes(algo: str, config) -> int:
     return config.population_size  # es, es-best; vanilla-ea2c's ES generation dominates
 
 
-WORKERS = {"train": worker_train, "ceiling": worker_ceiling, "sb3": worker_sb3, "numpy": worker_numpy}
+WORKERS = {
+    "train": worker_train,
+    "ceiling": worker_ceiling,
+    "sb3": worker_sb3,
+    "numpy": worker_numpy,
+}
 
 
 # ---- orchestration --------------------------------------------------------------------------
 
 
-def run_worker(kind: str, *args, timeout: float | None = None) -> dict:
+CACHE_DIR: str | None = None
+"""The compilation cache every worker of this run shares: empty at the start, so each
+configuration's first compile is cold; `warm` reruns then show what the cache saves."""
+
+
+def run_worker(kind: str, *args, timeout: float | None = 1800) -> dict:
     """Run one worker in a fresh interpreter; add its whole-process wall time and peak RSS."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, json.dumps(args)]
+    env = dict(os.environ)
+    if CACHE_DIR is not None:
+        env["EVOAC_COMPILATION_CACHE"] = CACHE_DIR
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         out, err = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -299,11 +335,21 @@ def main() -> None:
         print(json.dumps(WORKERS[opts.worker](*json.loads(opts.args))))
         return
 
+    import tempfile
+
     from evoac.registry import ALGORITHMS
 
+    global CACHE_DIR
+    cache = tempfile.TemporaryDirectory(prefix="evoac-bench-cache-")
+    CACHE_DIR = cache.name
     algos = opts.algos.split(",") if opts.algos else list(ALGORITHMS)
-    seeds_list = [int(s) for s in (opts.seeds or ("1,10,100" if opts.quick else "1,10,100,1000")).split(",")]
-    budgets = {a: (QUICK_BUDGETS.get(a, 1000) if opts.quick else ALGORITHMS[a].default_max_episodes) for a in algos}
+    seeds_list = [
+        int(s) for s in (opts.seeds or ("1,10,100" if opts.quick else "1,10,100,1000")).split(",")
+    ]
+    budgets = {
+        a: (QUICK_BUDGETS.get(a, 1000) if opts.quick else ALGORITHMS[a].default_max_episodes)
+        for a in algos
+    }
     sb3_steps = 3000 if opts.quick else 20000
     started = time.strftime("%Y-%m-%d %H:%M:%S")
     load_start = load_average()
@@ -313,8 +359,14 @@ def main() -> None:
         print(f"[{time.perf_counter() - t_start:7.1f}s] {msg}", flush=True)
 
     log(f"load average {load_start}; algorithms {algos}; seeds {seeds_list}")
-    sb3 = run_worker("sb3", sb3_steps)
-    log(f"SB3 A2C: {sb3}")
+    # Torch's default threads and one thread (faster for small networks on a busy CPU): the
+    # faster of the two is the baseline, so that no ratio is flattered by a slow setting.
+    sb3_runs = [run_worker("sb3", sb3_steps, threads) for threads in (0, 1)]
+    for run in sb3_runs:
+        log(f"SB3 A2C: {run}")
+    ok = [r for r in sb3_runs if "error" not in r]
+    sb3 = max(ok, key=lambda r: r["steps_per_s"]) if ok else sb3_runs[0]
+    sb3["all"] = sb3_runs
     numpy_ref = run_worker("numpy", 100 if opts.quick else 300)
     log(f"numpy A2C: {numpy_ref}")
 
@@ -323,17 +375,31 @@ def main() -> None:
         for seeds in seeds_list:
             ceiling = run_worker("ceiling", algo, seeds, 3)
             train = run_worker("train", algo, seeds, budgets[algo], "train-only")
-            row = {"algo": algo, "seeds": seeds, "budget": budgets[algo], "ceiling": ceiling, "train": train}
+            row = {
+                "algo": algo,
+                "seeds": seeds,
+                "budget": budgets[algo],
+                "ceiling": ceiling,
+                "train": train,
+            }
             if seeds == 100 and not opts.no_default_eval:
                 row["default"] = run_worker("train", algo, seeds, budgets[algo], "default")
             rows.append(row)
             log(f"{algo} x{seeds}: {summarise(row, sb3)}")
 
+    warm = {}
+    for algo in algos if not opts.quick else algos[:1]:
+        if 100 in seeds_list:
+            warm[algo] = run_worker("train", algo, 100, budgets[algo], "train-only")
+            log(f"{algo} x100 again, warm compilation cache: {warm[algo]}")
+
     reproduce = None
     if opts.reproduce:
         reproduce = time_reproduce(log)
     load_end = load_average()
-    text = render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end, budgets)
+    text = render(
+        rows, sb3, numpy_ref, reproduce, warm, opts, started, load_start, load_end, budgets
+    )
     opts.out.write_text(text)
     print()
     print(text)
@@ -371,32 +437,41 @@ def summarise(row: dict, sb3: dict) -> str:
     if "error" in t:
         return f"error: {t['error']}"
     return (
-        f"{fmt(steady(t))} steps/s steady, {fmt(whole(t))} whole-process, compile {t['compile_s']:.1f} s, "
-        f"process {t['process_s']:.1f} s, RSS {t['rss_mb']:.0f} MB; ceiling {fmt(c.get('steps_per_s'))}; "
+        f"{fmt(steady(t))} steps/s steady, {fmt(whole(t))} whole-process, "
+        f"compile {t['compile_s']:.1f} s, process {t['process_s']:.1f} s, "
+        f"RSS {t['rss_mb']:.0f} MB; ceiling {fmt(c.get('steps_per_s'))}; "
         f"x SB3 {fmt(ratio(steady(t), sb3.get('steps_per_s')))}"
     )
 
 
 def time_reproduce(log) -> dict:
+    """`evoac reproduce --seeds 100` twice: with an empty compilation cache, then warm."""
     import shutil
     import tempfile
 
-    out = Path(tempfile.mkdtemp(prefix="evoac-bench-reproduce-"))
-    cmd = [sys.executable, "-m", "evoac.cli", "reproduce", "--seeds", "100", "--quiet", "--out", str(out)]
-    start = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    seconds = time.perf_counter() - start
-    per_algo = {}
-    for summary in sorted(out.glob("runs/*/summary.json")):
-        s = json.loads(summary.read_text())
-        per_algo[s["algo"]] = {"wall_s": s["wall_time_s"], "compile_s": s["compile_time_s"]}
-    shutil.rmtree(out, ignore_errors=True)
-    result = {"seconds": seconds, "returncode": proc.returncode, "per_algo": per_algo}
-    log(f"evoac reproduce --seeds 100: {seconds:.1f} s (rc {proc.returncode})")
+    cache = tempfile.mkdtemp(prefix="evoac-bench-reproduce-cache-")
+    env = dict(os.environ, EVOAC_COMPILATION_CACHE=cache)
+    result = {}
+    for label in ("cold", "warm"):
+        out = Path(tempfile.mkdtemp(prefix="evoac-bench-reproduce-"))
+        cmd = [sys.executable, "-m", "evoac.cli", "reproduce", "--seeds", "100", "--quiet"]
+        start = time.perf_counter()
+        proc = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, env=env)
+        seconds = time.perf_counter() - start
+        per_algo = {}
+        for summary in sorted(out.glob("runs/*/summary.json")):
+            s = json.loads(summary.read_text())
+            per_algo[s["algo"]] = {"wall_s": s["wall_time_s"], "compile_s": s["compile_time_s"]}
+        shutil.rmtree(out, ignore_errors=True)
+        result[label] = {"seconds": seconds, "returncode": proc.returncode, "per_algo": per_algo}
+        log(f"evoac reproduce --seeds 100, {label} cache: {seconds:.1f} s (rc {proc.returncode})")
+    shutil.rmtree(cache, ignore_errors=True)
     return result
 
 
-def render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end, budgets) -> str:
+def render(
+    rows, sb3, numpy_ref, reproduce, warm, opts, started, load_start, load_end, budgets
+) -> str:
     import jax
 
     sb3_rate = sb3.get("steps_per_s")
@@ -408,7 +483,8 @@ def render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end,
         f"{os.cpu_count()} cores, load average {load_start} at the start and {load_end} at the end "
         f"(other jobs share this machine, so compare the ratios, which are measured in one run). "
         f"JAX {jax.__version__}, Python {platform.python_version()}. CartPole-v0, paper presets, "
-        f"`early_stop` off, budgets {', '.join(f'{a} {b}' for a, b in budgets.items())} episodes per seed.",
+        f"`early_stop` off, budgets (episodes per seed) "
+        f"{', '.join(f'{a} {b}' for a, b in budgets.items())}.",
         "",
         "Env steps are training env steps (masked steps and evaluation episodes never count). "
         "*Steady* excludes compilation (the runner's `wall_time_s - compile_time_s`); "
@@ -422,17 +498,23 @@ def render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end,
         "|---|---:|---|",
     ]
     if "error" not in sb3:
-        lines.append(
-            f"| Stable-Baselines3 A2C (defaults, CPU) | {fmt(sb3_rate)} | {sb3['steps']} steps in "
-            f"{sb3['learn_s']:.1f} s; start-up {sb3['process_s'] - sb3['learn_s']:.1f} s; "
-            f"RSS {sb3['rss_mb']:.0f} MB |"
-        )
+        for run in sb3["all"]:
+            if "error" in run:
+                continue
+            chosen = " (the baseline below)" if run is sb3 else ""
+            lines.append(
+                f"| Stable-Baselines3 A2C (defaults, CPU, {run['threads']} torch thread"
+                f"{'s' if run['threads'] != 1 else ''}){chosen} | {fmt(run['steps_per_s'])} | "
+                f"{run['steps']} steps in {run['learn_s']:.1f} s; start-up "
+                f"{run['process_s'] - run['learn_s']:.1f} s; RSS {run['rss_mb']:.0f} MB |"
+            )
     else:
         lines.append(f"| Stable-Baselines3 A2C | – | {sb3['error']} |")
     if "error" not in numpy_ref:
         lines.append(
             f"| numpy + Gymnasium loop of evoac's A2C, 1 seed | {fmt(numpy_ref['steps_per_s'])} | "
-            f"{numpy_ref['episodes']} episodes, {numpy_ref['steps']} steps in {numpy_ref['seconds']:.1f} s |"
+            f"{numpy_ref['episodes']} episodes, {numpy_ref['steps']} steps in "
+            f"{numpy_ref['seconds']:.1f} s |"
         )
     else:
         lines.append(f"| numpy A2C | – | {numpy_ref['error']} |")
@@ -466,7 +548,8 @@ def render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end,
             "`evoac train` and `evoac reproduce` pay.",
             "",
             "| algo | seeds | train env steps | eval episodes | steady steps/s | process s | "
-            "compile s | peak RSS MB | steady / SB3 | whole-process / SB3 | process s vs train-only |",
+            "compile s | peak RSS MB | steady / SB3 | whole-process / SB3 | "
+            "process s vs train-only |",
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for row in default_rows:
@@ -475,8 +558,9 @@ def render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end,
                 lines.append(f"| {row['algo']} | {row['seeds']} | error: {d['error']} |" + " |" * 8)
                 continue
             lines.append(
-                f"| {row['algo']} | {row['seeds']} | {d['train_steps']:,} | {d['eval_episodes']:,} | "
-                f"{fmt(steady(d))} | {d['process_s']:.1f} | {d['compile_s']:.1f} | {d['rss_mb']:.0f} | "
+                f"| {row['algo']} | {row['seeds']} | {d['train_steps']:,} | "
+                f"{d['eval_episodes']:,} | {fmt(steady(d))} | {d['process_s']:.1f} | "
+                f"{d['compile_s']:.1f} | {d['rss_mb']:.0f} | "
                 f"{fmt(ratio(steady(d), sb3_rate))}x | {fmt(whole_vs_sb3(d, sb3))}x | "
                 f"{fmt(ratio(d['process_s'], t.get('process_s')), 2)}x |"
             )
@@ -491,20 +575,56 @@ def render(rows, sb3, numpy_ref, reproduce, opts, started, load_start, load_end,
             "|---|---|---:|---:|---:|---:|---:|",
         ]
         lines += growth
+    if warm:
+        lines += [
+            "",
+            "## Second run, warm compilation cache (train-only, 100 seeds)",
+            "",
+            "The runner keeps compiled programs on disk (`EVOAC_COMPILATION_CACHE`, default "
+            "`~/.cache/evoac/jax`); a rerun of the same shapes skips XLA's compilation, leaving "
+            "tracing and lowering.",
+            "",
+            "| algo | compile s (cold -> warm) | process s (cold -> warm) | "
+            "whole-process steps/s | whole-process / SB3 |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        cold = {r["algo"]: r["train"] for r in rows if r["seeds"] == 100}
+        for algo, w in warm.items():
+            c = cold.get(algo, {})
+            if "error" in w or "error" in c:
+                continue
+            lines.append(
+                f"| {algo} | {c['compile_s']:.1f} -> {w['compile_s']:.1f} | "
+                f"{c['process_s']:.1f} -> {w['process_s']:.1f} | {fmt(whole(w))} | "
+                f"{fmt(whole_vs_sb3(w, sb3))}x |"
+            )
     if reproduce is not None:
-        per = ", ".join(f"{a} {v['wall_s']:.1f} s (compile {v['compile_s']:.1f})" for a, v in reproduce["per_algo"].items())
         lines += [
             "",
             "## `evoac reproduce --seeds 100` (five algorithms, CartPole-v0, paper presets)",
             "",
-            f"{reproduce['seconds']:.1f} s wall in total (exit code {reproduce['returncode']}); per run: {per}.",
+            "With the runner's default evaluation and `early_stop` off, as `reproduce` runs; "
+            "first with an empty compilation cache, then again with the cache it filled.",
+            "",
+            "| cache | total s | "
+            + " | ".join(f"{a} s (compile)" for a in reproduce["cold"]["per_algo"])
+            + " |",
+            "|---|---:|" + "---:|" * len(reproduce["cold"]["per_algo"]),
         ]
-    lines += ["", "## Targets", "", *targets(rows, sb3, reproduce)]
+        for label, r in reproduce.items():
+            cells = " | ".join(
+                f"{v['wall_s']:.1f} ({v['compile_s']:.1f})" for v in r["per_algo"].values()
+            )
+            rc = "" if r["returncode"] == 0 else f" (exit code {r['returncode']})"
+            lines.append(f"| {label}{rc} | {r['seconds']:.1f} | {cells} |")
+    lines += ["", "## Targets", "", *targets(rows, sb3, reproduce, warm)]
     return "\n".join(lines) + "\n"
 
 
 def fmt_pct(x: float | None) -> str:
-    return "–" if x is None else f"{100 * x:.0f}%"
+    if x is None:
+        return "–"
+    return f"{100 * x:.1f}%" if x < 0.1 else f"{100 * x:.0f}%"
 
 
 def growth_rows(rows: list[dict]) -> list[str]:
@@ -523,7 +643,7 @@ def growth_rows(rows: list[dict]) -> list[str]:
     return out
 
 
-def targets(rows: list[dict], sb3: dict, reproduce: dict | None) -> list[str]:
+def targets(rows: list[dict], sb3: dict, reproduce: dict | None, warm: dict) -> list[str]:
     out = [TARGETS_TEXT.rstrip("\n")]
     by_key = {(r["algo"], r["seeds"]): r for r in rows}
 
@@ -545,7 +665,9 @@ def targets(rows: list[dict], sb3: dict, reproduce: dict | None) -> list[str]:
         if seeds != 100 or "error" in row["train"]:
             continue
         c = row["train"]["compile_s"]
-        add(f"{algo} compile < 5 s", f"{c:.1f} s", c < 5)
+        w = warm.get(algo, {}).get("compile_s")
+        value = f"{c:.1f} s cold" + ("" if w is None else f", {w:.1f} s warm")
+        add(f"{algo} compile < 5 s", value, c < 5)
     for (algo, seeds), row in by_key.items():
         if seeds != 100 or "error" in row["train"]:
             continue
@@ -558,7 +680,12 @@ def targets(rows: list[dict], sb3: dict, reproduce: dict | None) -> list[str]:
         g = b["train"]["process_s"] / a["train"]["process_s"]
         add(f"{algo} 1000 seeds <= 12x the time of 100 seeds", f"{g:.2f}x", g <= 12)
     if reproduce is not None:
-        add("`evoac reproduce` (5 x 100 seeds) < 60 s", f"{reproduce['seconds']:.1f} s", reproduce["seconds"] < 60)
+        cold, warm_s = reproduce["cold"]["seconds"], reproduce["warm"]["seconds"]
+        add(
+            "`evoac reproduce` (5 x 100 seeds) < 60 s",
+            f"{cold:.1f} s cold cache, {warm_s:.1f} s warm",
+            cold < 60,
+        )
     return out
 
 

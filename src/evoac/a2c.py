@@ -132,10 +132,12 @@ class A2C:
         values = self.critic.apply(critic_params, batch.obs)[..., 0]
         bootstrap = None
         if cfg.bootstrap_truncation:
-            bootstrap = jax.lax.stop_gradient(self.critic.apply(critic_params, batch.next_obs)[..., 0])
-        returns = jax.vmap(discounted_returns, in_axes=(0, 0, 0, None, 0 if bootstrap is not None else None))(
-            batch.rewards, batch.terminated, batch.truncated, cfg.gamma, bootstrap
-        )
+            bootstrap = jax.lax.stop_gradient(
+                self.critic.apply(critic_params, batch.next_obs)[..., 0]
+            )
+        returns = jax.vmap(
+            discounted_returns, in_axes=(0, 0, 0, None, 0 if bootstrap is not None else None)
+        )(batch.rewards, batch.terminated, batch.truncated, cfg.gamma, bootstrap)
         mask = batch.valid.astype(jnp.float32)
         count = jnp.maximum(mask.sum(), 1.0)
         advantages = jax.lax.stop_gradient(returns - values)

@@ -1,12 +1,20 @@
-"""Environments: ids, horizons, thresholds, and whole-episode rollouts inside one `lax.scan`.
+"""Environments: ids, horizons, thresholds, and whole-episode rollouts.
 
 Ids match Gymnasium's so a policy trained here can be checked there. `CartPole-v0` is gymnax
 CartPole with a 200-step limit: the paper's task.
+
+A rollout steps one episode in a `while_loop` that stops as soon as the episode, or under
+`vmap` every episode of the batch, has ended: the masked tail after the longest episode is
+never computed. Two small `custom_vmap` helpers keep that loop cheap when batched (an
+unbatched loop condition and step counter, plain update-slices for the trajectory buffers),
+and a few process-wide settings at the end of this module make the CPU programs compile and
+run faster (see benchmarks/README.md).
 """
 
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -15,27 +23,6 @@ import gymnax
 import jax
 import jax.numpy as jnp
 from jax import custom_batching
-
-
-def _unroll_threefry_on_cpu() -> None:
-    """Lower JAX's threefry hash without its rolled 5-iteration loop on CPU too.
-
-    JAX rolls the hash into a `fori_loop` on CPU to save compile time, but inside an
-    environment loop that adds a nested while loop (with its own thunks and copies) to every
-    random draw of every step. Unrolled, the same bits come out, each step is cheaper and the
-    programs here even compile faster. A no-op if JAX's internals have moved.
-    """
-    try:
-        from jax._src.interpreters import mlir
-        from jax._src.random import threefry2x32 as threefry
-    except ImportError:  # pragma: no cover - depends on the JAX version
-        return
-    rule = getattr(threefry, "_threefry2x32_lowering_rule", None)
-    if rule is not None:
-        mlir.register_lowering(threefry.threefry2x32_p, rule, platform="cpu")
-
-
-_unroll_threefry_on_cpu()
 
 
 class EvoacError(ValueError):
@@ -253,8 +240,12 @@ def rollout(
     steps = jnp.arange(horizon)
     valid = steps < length
     last = steps == length - 1
+
+    def rows(mask):  # [T] -> broadcastable against [T, *obs_shape]
+        return mask.reshape(mask.shape + (1,) * (obs_buf.ndim - 1))
+
     shifted = jnp.concatenate([obs_buf[1:], jnp.zeros_like(obs_buf[:1])])
-    next_obs = jnp.where(last[:, None], last_obs, shifted * (valid & ~last)[:, None])
+    next_obs = jnp.where(rows(last), last_obs, jnp.where(rows(valid & ~last), shifted, 0))
     return Trajectory(
         obs=obs_buf,
         actions=action_buf,
@@ -284,3 +275,56 @@ def episode_returns(
         return _episode_loop(env, env_params, policy, k, horizon, record, init)
 
     return jax.vmap(one)(jax.random.split(key, num_episodes))
+
+
+# ---- process-wide speed settings (at import, before any computation) -----------------------
+
+
+def _unroll_threefry_on_cpu() -> None:
+    """Lower JAX's threefry hash without its rolled 5-iteration loop on CPU too.
+
+    JAX rolls the hash into a `fori_loop` on CPU to save compile time, but inside an
+    environment loop that adds a nested while loop (with its own thunks and copies) to every
+    random draw of every step. Unrolled, the same bits come out, each step is cheaper and the
+    programs here even compile faster. A no-op if JAX's internals have moved.
+    """
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as threefry
+    except ImportError:  # pragma: no cover - depends on the JAX version
+        return
+    rule = getattr(threefry, "_threefry2x32_lowering_rule", None)
+    if rule is not None:
+        mlir.register_lowering(threefry.threefry2x32_p, rule, platform="cpu")
+
+
+_unroll_threefry_on_cpu()
+
+XLA_CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+"""XLA CPU flags evoac adds to `XLA_FLAGS` (unless that flag is already set there). The legacy
+loop emitters compile the training programs in about half the time of the newer fusion
+emitters and run them about as fast (benchmarks/RESULTS.md); compile time is most of a short
+run. They take effect only if set before JAX starts its CPU backend, i.e. before any
+computation of the process; `EVOAC_XLA_FLAGS=0` leaves `XLA_FLAGS` alone."""
+
+
+XLA_FLAGS_TESTED_JAXLIB = ((0, 10),)
+"""jaxlib releases known to have the flags: XLA aborts the process on a flag it does not know."""
+
+
+def _add_xla_cpu_flags() -> None:
+    if os.environ.get("EVOAC_XLA_FLAGS", "").strip().lower() in ("0", "off", "false", "no"):
+        return
+    try:
+        from jaxlib.version import __version__ as jaxlib_version
+    except ImportError:  # pragma: no cover
+        return
+    if tuple(int(part) for part in jaxlib_version.split(".")[:2]) not in XLA_FLAGS_TESTED_JAXLIB:
+        return
+    current = os.environ.get("XLA_FLAGS", "")
+    added = [flag for flag in XLA_CPU_FLAGS if flag.split("=")[0] not in current]
+    if added:
+        os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
+
+
+_add_xla_cpu_flags()

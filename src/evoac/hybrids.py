@@ -23,11 +23,12 @@ import jax.numpy as jnp
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from evoac import networks
+from evoac import exploration, networks
 from evoac.a2c import A2C, A2CConfig, A2CState
 from evoac.config import option
 from evoac.envs import EvoacError, episode_returns
 from evoac.es import ES, STRATEGY_DESCRIPTIONS, ESConfig, ESSettings, make_strategy
+from evoac.exploration import EpisodeSummary, NoveltySearch, NoveltySettings
 
 
 def project(config: Any, config_cls: type, **values: Any) -> Any:
@@ -62,6 +63,7 @@ class VanillaEA2CConfig(ESSettings, A2CConfig):
 class VanillaEA2CState(struct.PyTreeNode):
     learner: A2CState
     strategy_state: Any
+    archive: Any = None  # novelty archive of the ES part (novelty_weight > 0)
 
 
 class VanillaEA2C:
@@ -82,6 +84,10 @@ class VanillaEA2C:
     `actor_lr`. The critic's Adam is always kept: the critic does not jump.
 
     The current policy is the A2C-updated actor, from which the next generation spawns.
+
+    Exploration options: the ES part mixes novelty into its fitness (its archive is in the
+    state); with `obs_norm` the statistics live in the learner's networks and take in the
+    observations of the ES candidates and of A2C's episodes alike.
     """
 
     def __init__(self, config: VanillaEA2CConfig, env: Any, env_params: Any, horizon: int):
@@ -99,8 +105,10 @@ class VanillaEA2C:
     def init(self, key: jax.Array) -> VanillaEA2CState:
         learner_key, strategy_key = jax.random.split(key)
         learner = self.a2c.init(learner_key)
-        flat, _ = ravel_pytree(learner.actor_params)
-        return VanillaEA2CState(learner, self.strategy.init(strategy_key, flat))
+        flat, _ = ravel_pytree(exploration.trainable(learner.actor_params))
+        return VanillaEA2CState(
+            learner, self.strategy.init(strategy_key, flat), self.es.novelty.init(self.es.obs_dim)
+        )
 
     def policy_params(self, state: VanillaEA2CState) -> Any:
         return state.learner.actor_params
@@ -114,12 +122,17 @@ class VanillaEA2C:
 
     def step(self, state: VanillaEA2CState, key: jax.Array) -> tuple[VanillaEA2CState, dict]:
         ask_key, eval_key, tell_key, a2c_key = jax.random.split(key, 4)
-        flat, _ = ravel_pytree(state.learner.actor_params)
+        flat, _ = ravel_pytree(exploration.trainable(state.learner.actor_params))
+        stats = exploration.get_obs_stats(state.learner.actor_params)
         strategy_state = self.strategy.with_mean(state.strategy_state, flat)
         population = self.strategy.ask(ask_key, strategy_state)
-        es_returns, es_lengths = self.es.evaluate_candidates(population, eval_key)
-        strategy_state = self.strategy.tell(tell_key, strategy_state, population, es_returns)
-        learner = self.jump(state.learner, self.es.unravel(self.strategy.mean(strategy_state)))
+        episodes = self.es.evaluate_candidates(population, eval_key, stats)
+        es_returns, es_lengths = episodes.returns, episodes.lengths
+        fitness, stats, archive, explore_metrics = self.es.explore(stats, state.archive, episodes)
+        strategy_state = self.strategy.tell(tell_key, strategy_state, population, fitness)
+        mean = self.strategy.mean(strategy_state)
+        learner = self.jump(state.learner, self.es.actor_variables(mean, stats))
+        learner = self.a2c.with_obs_stats(learner, stats)
         learner, a2c_metrics = self.a2c.step(learner, a2c_key)
 
         es_episodes, a2c_episodes = es_returns.shape[0], self.a2c.episodes_per_iteration
@@ -135,15 +148,16 @@ class VanillaEA2C:
             "es/return_mean": es_returns.mean(),
             "es/return_max": es_returns.max(),
             "a2c/return_mean": a2c_metrics["train/return_mean"],
+            **explore_metrics,
         }
-        return VanillaEA2CState(learner, strategy_state), metrics
+        return VanillaEA2CState(learner, strategy_state, archive), metrics
 
 
 # ---- Evolutionary A2C ------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class EA2CConfig(A2CConfig):
+class EA2CConfig(NoveltySettings, A2CConfig):
     """The A2C settings of every member, and the population around them."""
 
     strategy: str = option(
@@ -171,6 +185,9 @@ class EA2CConfig(A2CConfig):
         1, "selection_metric=extra: episodes per member (charged as training)", low=1
     )
     selection_greedy: bool = option(True, "selection_metric=extra: act greedily (argmax)")
+    selection_common: bool = option(
+        False, "selection_metric=extra: every member gets the same episode keys (start states)"
+    )
     strategy_std: float | None = option(
         None, "evosax strategy: initial std (none: its tuned default)", low=0.0, low_open=True
     )
@@ -184,6 +201,7 @@ class EA2CState(struct.PyTreeNode):
     parent: A2CState  # the last selected member: the current policy and its critic
     parent_fitness: jax.Array
     strategy_state: Any
+    archive: Any = None  # novelty archive (novelty_weight > 0)
 
 
 class EvolutionaryA2C:
@@ -194,7 +212,9 @@ class EvolutionaryA2C:
     (`selection_metric`, the paper says only "based on the rewards obtained") is the mean return
     of its training episodes (`mean`, default), of its last update's episodes (`last`), or of
     `selection_episodes` extra episodes after training (`extra`; they decide the update, so they
-    are charged as training episodes). The fittest trained member becomes the parent.
+    are charged as training episodes). The fittest trained member becomes the parent. With
+    `selection_common`, every member's extra episodes share their keys, so members are compared
+    on the same start states (common random numbers), not on their luck in drawing them.
 
     Spawning: with the `paper` strategy (an `evoac.es.BestES`), the next population is the
     parent (if `elitism`) plus copies whose actor parameters get Gaussian noise of std
@@ -206,6 +226,12 @@ class EvolutionaryA2C:
 
     The current policy is the selected parent's actor. Initially the parent is a freshly
     initialised learner and the first population is spawned from it.
+
+    Exploration options: with novelty, the parent is the member with the best mix of return
+    and novelty ranks (the descriptor is the mean final observation of the episodes its
+    fitness comes from), and the strategy is told that mix; `parent_fitness` stays the return.
+    With `obs_norm`, every member's A2C updates its own copy of the statistics, and the
+    children inherit the parent's.
     """
 
     def __init__(self, config: EA2CConfig, env: Any, env_params: Any, horizon: int):
@@ -220,7 +246,8 @@ class EvolutionaryA2C:
             )
         self.updates_per_member = config.a2c_episodes // config.episodes_per_update
         template = networks.init_params(self.actor, jax.random.PRNGKey(0), self.a2c.obs_dim)
-        flat, self.unravel = ravel_pytree(template)
+        flat, self.unravel = ravel_pytree(exploration.trainable(template))
+        self.novelty = NoveltySearch.from_settings(config)
         self.strategy = make_strategy(
             config.strategy,
             selection="best",
@@ -241,13 +268,14 @@ class EvolutionaryA2C:
     def init(self, key: jax.Array) -> EA2CState:
         parent_key, strategy_key, spawn_key = jax.random.split(key, 3)
         parent = self.a2c.init(parent_key)
-        flat, _ = ravel_pytree(parent.actor_params)
+        flat, _ = ravel_pytree(exploration.trainable(parent.actor_params))
         strategy_state = self.strategy.init(strategy_key, flat)
         return EA2CState(
             members=self.spawn(parent, strategy_state, spawn_key),
             parent=parent,
             parent_fitness=jnp.float32(-jnp.inf),
             strategy_state=strategy_state,
+            archive=self.novelty.init(self.a2c.obs_dim),
         )
 
     def policy_params(self, state: EA2CState) -> Any:
@@ -256,7 +284,10 @@ class EvolutionaryA2C:
     def spawn(self, parent: A2CState, strategy_state: Any, key: jax.Array) -> A2CState:
         """The next population: actors asked from the strategy, the rest copied from `parent`."""
         size = self.config.population_size
-        actors = jax.vmap(self.unravel)(self.strategy.ask(key, strategy_state))
+        stats = exploration.get_obs_stats(parent.actor_params)
+        actors = jax.vmap(lambda flat: exploration.set_obs_stats(self.unravel(flat), stats))(
+            self.strategy.ask(key, strategy_state)
+        )
         members = _broadcast(parent, size).replace(actor_params=actors)
         if self.config.elitism:
             members = jax.tree.map(lambda m, p: m.at[0].set(p), members, parent)
@@ -266,16 +297,26 @@ class EvolutionaryA2C:
         """A2C updates of one member, scanned; metrics have a leading axis [update]."""
         return jax.lax.scan(self.a2c.step, member, jax.random.split(key, self.updates_per_member))
 
-    def selection_returns(self, actor_params: Any, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """`(returns, lengths)` of one member's `selection_episodes` extra episodes."""
+    def selection_returns(self, actor_params: Any, key: jax.Array) -> EpisodeSummary:
+        """One member's `selection_episodes` extra episodes.
+
+        Final observations and observation moments are collected only when novelty or
+        `obs_norm` needs them (else None).
+        """
         greedy = self.config.selection_greedy
 
         def policy(obs, k):
             return networks.act(self.actor, actor_params, obs, k, greedy=greedy)
 
-        return episode_returns(
-            self.env, self.env_params, policy, key, self.horizon, self.selection_episodes
-        )
+        args = (self.env, self.env_params, policy, key, self.horizon, self.selection_episodes)
+        if self.novelty.enabled or self.config.obs_norm:
+            return exploration.episode_summaries(*args)
+        return EpisodeSummary(*episode_returns(*args), None, None)
+
+    def _fold_obs_stats(self, member: A2CState, moments: exploration.Moments) -> A2CState:
+        stats = exploration.get_obs_stats(member.actor_params)
+        stats = exploration.update_obs_stats(stats, exploration.reduce_moments(moments))
+        return self.a2c.with_obs_stats(member, stats)
 
     def fitness(self, train_metrics: dict, selection: jax.Array | None) -> jax.Array:
         """Fitness of every member `[population]` by `selection_metric`."""
@@ -288,10 +329,13 @@ class EvolutionaryA2C:
 
     def train_population(
         self, members: A2CState, key: jax.Array
-    ) -> tuple[A2CState, jax.Array, dict]:
-        """Train every member (vmapped) and score it: `(trained, fitness [population], metrics)`.
+    ) -> tuple[A2CState, jax.Array, jax.Array | None, dict]:
+        """Train every member (vmapped) and score it.
 
-        The metrics cover every training episode of the generation, selection episodes included.
+        Returns `(trained, fitness [population], descriptors, metrics)`; the descriptors
+        `[population, obs_dim]` (None without novelty) are the mean final observations of the
+        episodes the fitness comes from. The metrics cover every training episode of the
+        generation, selection episodes included.
         """
         size = self.config.population_size
         train_key, select_key = jax.random.split(key)
@@ -302,15 +346,25 @@ class EvolutionaryA2C:
         steps = train_metrics["train/steps"].sum()
         return_sum = (train_metrics["train/return_mean"] * self.config.episodes_per_update).sum()
         return_max = train_metrics["train/return_max"].max()
-        selection = None
+        selection, descriptors = None, None
+        if self.novelty.enabled:
+            final_obs = train_metrics["explore/final_obs"]  # [population, update, episode, dim]
+            descriptors = final_obs.reshape(size, -1, final_obs.shape[-1]).mean(1)
         if self.selection_episodes:
-            selection, lengths = jax.vmap(self.selection_returns)(
-                trained.actor_params, jax.random.split(select_key, size)
-            )
+            if self.config.selection_common:  # common random numbers: a fairer comparison
+                select_keys = jnp.broadcast_to(select_key, (size, *select_key.shape))
+            else:
+                select_keys = jax.random.split(select_key, size)
+            extra = jax.vmap(self.selection_returns)(trained.actor_params, select_keys)
+            selection = extra.returns
             episodes += selection.size
-            steps += lengths.sum()
+            steps += extra.lengths.sum()
             return_sum += selection.sum()
             return_max = jnp.maximum(return_max, selection.max())
+            if self.novelty.enabled:
+                descriptors = extra.final_obs.mean(1)
+            if self.config.obs_norm:  # experience too: each member's statistics take it in
+                trained = jax.vmap(self._fold_obs_stats)(trained, extra.moments)
         fitness = self.fitness(train_metrics, selection)
         metrics = {k: v.mean() for k, v in train_metrics.items() if k.startswith("losses/")}
         metrics |= {
@@ -319,27 +373,44 @@ class EvolutionaryA2C:
             "train/episodes": episodes,
             "train/steps": steps,
         }
-        return trained, fitness, metrics
+        return trained, fitness, descriptors, metrics
 
     def next_generation(
-        self, state: EA2CState, trained: A2CState, fitness: jax.Array, key: jax.Array
+        self,
+        state: EA2CState,
+        trained: A2CState,
+        fitness: jax.Array,
+        key: jax.Array,
+        descriptors: jax.Array | None = None,
     ) -> EA2CState:
-        """Select the fittest trained member as the parent, tell the strategy, spawn."""
+        """Select the fittest trained member as the parent, tell the strategy, spawn.
+
+        With novelty (and `descriptors`), selection and strategy use the mixed fitness.
+        """
         tell_key, spawn_key = jax.random.split(key)
-        best = jnp.argmax(fitness)
+        score, archive = fitness, state.archive
+        if descriptors is not None:
+            score, archive, _ = self.novelty.fitness(state.archive, fitness, descriptors)
+        best = jnp.argmax(score)
         parent = jax.tree.map(lambda x: x[best], trained)
-        flat_actors = jax.vmap(lambda p: ravel_pytree(p)[0])(trained.actor_params)
-        strategy_state = self.strategy.tell(tell_key, state.strategy_state, flat_actors, fitness)
+        flat_actors = jax.vmap(lambda p: ravel_pytree(exploration.trainable(p))[0])(
+            trained.actor_params
+        )
+        strategy_state = self.strategy.tell(tell_key, state.strategy_state, flat_actors, score)
         return EA2CState(
             members=self.spawn(parent, strategy_state, spawn_key),
             parent=parent,
             parent_fitness=fitness[best],
             strategy_state=strategy_state,
+            archive=archive,
         )
 
     def step(self, state: EA2CState, key: jax.Array) -> tuple[EA2CState, dict]:
         train_key, next_key = jax.random.split(key)
-        trained, fitness, metrics = self.train_population(state.members, train_key)
-        state = self.next_generation(state, trained, fitness, next_key)
+        trained, fitness, descriptors, metrics = self.train_population(state.members, train_key)
+        if descriptors is not None:
+            novelties = exploration.novelty(state.archive, descriptors, self.novelty.k)
+            metrics["explore/novelty_mean"] = novelties.mean()
+        state = self.next_generation(state, trained, fitness, next_key, descriptors)
         metrics |= {"ea2c/fitness_best": state.parent_fitness, "ea2c/fitness_mean": fitness.mean()}
         return state, metrics

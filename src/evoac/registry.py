@@ -30,6 +30,23 @@ class AlgorithmEntry:
 
 ALGORITHMS: dict[str, AlgorithmEntry] = {}
 
+# Exploration for sparse rewards (evoac.exploration), tuned on MountainCar-v0 but nothing in it
+# knows that task: a small tanh actor on running-normalised observations, and novelty of the
+# final observation mixed into the fitness (README, "MountainCar").
+_EXPLORE_ES = {
+    "actor_hidden": (16,),
+    "activation": "tanh",
+    "obs_norm": True,
+    "novelty_weight": 0.2,
+    "population_size": 20,
+    "noise_std": 0.1,
+    "learning_rate": 0.05,
+    "antithetic": True,
+}
+_EXPLORE_ES_TEXT = (
+    "obs_norm, novelty 0.2 (final obs), tanh 16 actor, population 20 antithetic, std 0.1, lr 0.05"
+)
+
 
 def register(entry: AlgorithmEntry) -> AlgorithmEntry:
     ALGORITHMS[entry.name] = entry
@@ -59,10 +76,12 @@ register(
         presets={
             "paper": {"selection": "weighted"},
             "tuned": {"selection": "weighted", "learning_rate": 0.03},
+            "mountaincar": {"selection": "weighted", **_EXPLORE_ES},
         },
         preset_descriptions={
             "paper": "population 50, std 0.1, lr 0.001, z-scored returns",
             "tuned": "lr 0.03 (scripts/sweeps/es.md)",
+            "mountaincar": f"sparse rewards: {_EXPLORE_ES_TEXT}",
         },
         default_max_episodes=5000,
         generational=True,
@@ -92,9 +111,15 @@ register(
         description="vanilla E-A2C: one ES update, then one A2C update, each iteration (paper 3.1)",
         config_cls=VanillaEA2CConfig,
         build=VanillaEA2C,
-        presets={"paper": {"es_update": "weighted"}},
+        presets={
+            "paper": {"es_update": "weighted"},
+            "tuned": {"es_update": "best", "actor_lr": 0.03},
+            "mountaincar": {"es_update": "weighted", **_EXPLORE_ES, "actor_lr": 0.001},
+        },
         preset_descriptions={
-            "paper": "ES population 50, std 0.1, lr 0.001 (weighted), then A2C on 1 episode"
+            "paper": "ES population 50, std 0.1, lr 0.001 (weighted), then A2C on 1 episode",
+            "tuned": "best-candidate ES, A2C actor lr 0.03 (scripts/sweeps/vanilla-ea2c.md)",
+            "mountaincar": f"sparse rewards: ES {_EXPLORE_ES_TEXT}; A2C actor lr 0.001",
         },
         default_max_episodes=10000,
         generational=True,
@@ -106,9 +131,29 @@ register(
         description="evolutionary A2C: a population of A2C learners, best one spawns (paper 3.2)",
         config_cls=EA2CConfig,
         build=EvolutionaryA2C,
-        presets={"paper": {"population_size": 50, "noise_std": 0.1, "a2c_episodes": 5}},
+        presets={
+            "paper": {"population_size": 50, "noise_std": 0.1, "a2c_episodes": 5},
+            "tuned": {"population_size": 10, "noise_std": 0.1, "a2c_episodes": 2},
+            "mountaincar": {
+                "actor_hidden": (16,),
+                "activation": "tanh",
+                "obs_norm": True,
+                "novelty_weight": 0.1,
+                "population_size": 20,
+                "noise_std": 0.1,
+                "a2c_episodes": 1,
+                "actor_lr": 0.001,
+                "selection_metric": "extra",
+                "selection_episodes": 5,
+                "selection_common": True,
+            },
+        },
         preset_descriptions={
-            "paper": "50 learners x 5 A2C episodes, best by mean return, noise std 0.1 on actors"
+            "paper": "50 learners x 5 A2C episodes, best by mean return, noise std 0.1 on actors",
+            "tuned": "10 learners x 2 A2C episodes (scripts/sweeps/ea2c.md)",
+            "mountaincar": "sparse rewards: obs_norm, novelty 0.1 (final obs), tanh 16 actor; "
+            "20 learners x 1 A2C episode (actor lr 0.001), best by 5 greedy episodes on common "
+            "start states",
         },
         default_max_episodes=5000,
         generational=True,

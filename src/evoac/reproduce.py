@@ -217,8 +217,11 @@ def reproduce(
 ) -> dict[str, Path]:
     """Train every algorithm with `preset` on `env_id`, then `report` into `out`.
 
-    Each run lands in `out/runs/ALGO-PRESET`. `early_stop` is off by default so that every
-    seed's learning curve covers the whole budget (first hit and solved do not depend on it).
+    Each run lands in `out/runs/ALGO-PRESET`. An algorithm without `preset` runs its `paper`
+    preset (so `--preset mountaincar` puts the exploration presets beside the paper's
+    baselines; the table's preset column says which ran); a preset no algorithm has is an
+    error. `early_stop` is off by default so that every seed's learning curve covers the
+    whole budget (first hit and solved do not depend on it).
     A run already in `out` with the same settings is reused (finished) or resumed (killed);
     `overwrite` retrains it.
     """
@@ -227,12 +230,13 @@ def reproduce(
 
     get_env_spec(env_id)
     entries = [get_entry(a) for a in algorithms]
-    for entry in entries:
-        if preset not in entry.presets:
-            raise EvoacError(
-                f"preset {preset!r} is not defined for {entry.name}; "
-                f"it has: {', '.join(entry.presets)}"
-            )
+    if not any(preset in entry.presets for entry in entries):
+        known = sorted({name for entry in entries for name in entry.presets})
+        raise EvoacError(
+            f"preset {preset!r} is not defined for any of {', '.join(algorithms)}; "
+            f"presets: {', '.join(known)}"
+        )
+    presets = {e.name: preset if preset in e.presets else "paper" for e in entries}
     out = prepare_out_dir(Path(out))
     runs_dir = prepare_out_dir(out / "runs")
     run_dirs = []
@@ -245,15 +249,15 @@ def reproduce(
             run = RunConfig(
                 algo=entry.name,
                 env_id=env_id,
-                preset=preset,
+                preset=presets[entry.name],
                 num_seeds=num_seeds,
                 max_episodes=max_episodes or entry.default_max_episodes,
                 early_stop=early_stop,
             )
-            run_dir = runs_dir / f"{entry.name}-{preset}"
+            run_dir = runs_dir / f"{entry.name}-{presets[entry.name]}"
             train(
                 run,
-                build_config(entry.name, preset),
+                build_config(entry.name, presets[entry.name]),
                 out=run_dir,
                 progress=bar or False,
                 overwrite=overwrite,

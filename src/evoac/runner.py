@@ -90,10 +90,38 @@ def _all_finite(tree: Any) -> jax.Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
 
 
+COMPILATION_CACHE_ENV = "EVOAC_COMPILATION_CACHE"
+
+
+def enable_compilation_cache() -> str | None:
+    """Keep compiled programs on disk, so that a later run of the same shapes skips XLA.
+
+    The directory is `$EVOAC_COMPILATION_CACHE`, else `$XDG_CACHE_HOME/evoac/jax` (default
+    `~/.cache/evoac/jax`); `EVOAC_COMPILATION_CACHE=0` turns it off, and a directory already
+    set in `jax.config` is kept. JAX keys the cache on the program, its compile options and
+    the JAX version, so a stale entry is never used. Returns the directory in use, if any.
+    """
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    setting = os.environ.get(COMPILATION_CACHE_ENV)
+    if setting is not None and setting.strip().lower() in ("", "0", "off", "false", "no"):
+        return None
+    cache_home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    path = setting or os.path.join(cache_home, "evoac", "jax")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
+
+
 class Trainer:
     """Builds the algorithm and the compiled chunk for one `RunConfig` + algorithm config."""
 
     def __init__(self, run: RunConfig, algo_config: Any):
+        enable_compilation_cache()  # before the first compilation of this process, if it can
         self.run = validate(run)
         self.algo_config = algo_config
         self.entry = get_entry(run.algo)
