@@ -288,3 +288,61 @@ def test_exploration_makes_ea2c_leave_the_mountaincar_plateau():
     assert max(results["plain"]) == -200.0
     assert min(results["explore"]) > -200.0
     assert np.mean(results["explore"]) > np.mean(results["plain"]) + 30
+
+
+def test_reproduce_falls_back_to_paper_for_algorithms_without_the_preset(tmp_path):
+    from evoac.envs import EvoacError
+    from evoac.reproduce import reproduce
+
+    reproduce(
+        "MountainCar-v0",
+        num_seeds=1,
+        out=tmp_path / "r",
+        preset="mountaincar",
+        algorithms=("a2c", "es"),
+        max_episodes=40,
+        progress=False,
+    )
+    table = (tmp_path / "r" / "table.csv").read_text().splitlines()
+    assert table[1].startswith("a2c,paper,") and table[2].startswith("es,mountaincar,")
+    with pytest.raises(EvoacError, match="not defined for any"):
+        reproduce("MountainCar-v0", out=tmp_path / "x", preset="mountaincar", algorithms=("a2c",))
+    assert not (tmp_path / "x").exists()
+
+
+def test_archive_and_statistics_are_checkpointed_and_resume_exactly(tmp_path):
+    import _thread
+    import threading
+    import time
+
+    from evoac.runner import CHECKPOINT_FILE, resume
+
+    run = RunConfig(
+        algo="es",
+        env_id="MountainCar-v0",
+        num_seeds=2,
+        max_episodes=48,
+        eval_every=12,
+        eval_episodes=3,
+        early_stop=False,
+        chunk_blocks=1,
+    )
+    config = small(ESConfig, obs_norm=True, novelty_weight=0.2)
+    ref = train(run, config, out=tmp_path / "ref", progress=False)
+    out = tmp_path / "run"
+
+    def interrupt_after_first_checkpoint():
+        while not (out / CHECKPOINT_FILE).exists():
+            time.sleep(0.002)
+        _thread.interrupt_main()
+
+    watcher = threading.Thread(target=interrupt_after_first_checkpoint, daemon=True)
+    watcher.start()
+    with pytest.raises(KeyboardInterrupt):
+        train(run, config, out=out, progress=False)
+        time.sleep(60)  # only reached if the run finished first; the check below fails then
+    watcher.join()
+    assert not (out / "summary.json").exists()
+    assert resume(out, progress=False)["per_seed"] == ref["per_seed"]
+    saved = [(d / "policy_params.msgpack").read_bytes() for d in (out, tmp_path / "ref")]
+    assert saved[0] == saved[1]

@@ -2,6 +2,10 @@
 
 from typing import Any
 
+from evoac._xla_flags import add_xla_cpu_flags
+
+add_xla_cpu_flags()  # before any evoac module imports JAX; cheap, imports no JAX itself
+
 __version__ = "0.1.0"
 __all__ = ["__version__", "load_policy"]
 

@@ -14,7 +14,6 @@ run faster (see benchmarks/README.md).
 from __future__ import annotations
 
 import functools
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -299,32 +298,3 @@ def _unroll_threefry_on_cpu() -> None:
 
 
 _unroll_threefry_on_cpu()
-
-XLA_CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
-"""XLA CPU flags evoac adds to `XLA_FLAGS` (unless that flag is already set there). The legacy
-loop emitters compile the training programs in about half the time of the newer fusion
-emitters and run them about as fast (benchmarks/RESULTS.md); compile time is most of a short
-run. They take effect only if set before JAX starts its CPU backend, i.e. before any
-computation of the process; `EVOAC_XLA_FLAGS=0` leaves `XLA_FLAGS` alone."""
-
-
-XLA_FLAGS_TESTED_JAXLIB = ((0, 10),)
-"""jaxlib releases known to have the flags: XLA aborts the process on a flag it does not know."""
-
-
-def _add_xla_cpu_flags() -> None:
-    if os.environ.get("EVOAC_XLA_FLAGS", "").strip().lower() in ("0", "off", "false", "no"):
-        return
-    try:
-        from jaxlib.version import __version__ as jaxlib_version
-    except ImportError:  # pragma: no cover
-        return
-    if tuple(int(part) for part in jaxlib_version.split(".")[:2]) not in XLA_FLAGS_TESTED_JAXLIB:
-        return
-    current = os.environ.get("XLA_FLAGS", "")
-    added = [flag for flag in XLA_CPU_FLAGS if flag.split("=")[0] not in current]
-    if added:
-        os.environ["XLA_FLAGS"] = " ".join([current, *added]).strip()
-
-
-_add_xla_cpu_flags()

@@ -266,6 +266,7 @@ class EvosaxES:
         (CMA-ES caches the eigendecomposition of its covariance). That update does not depend
         on the key for any registered strategy (a test checks it), so it is replayed here.
         """
+        fitness, state = jax.lax.optimization_barrier((fitness, state))
         _, state = self._es.ask(key, state, self.params)
         state, _ = self._es.tell(key, population, -fitness, state, self.params)
         return state
