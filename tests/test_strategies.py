@@ -110,6 +110,34 @@ def test_with_mean_recentres_an_evosax_strategy(key):
     assert float(jnp.abs(population.mean(0) - TARGET).max()) < 0.1
 
 
+def equations(jaxpr):
+    """Every equation of `jaxpr`, those of its sub-jaxprs (loops, calls) included."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, list | tuple) else [value]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    yield from equations(inner)
+
+
+@pytest.mark.parametrize("method", ["ask", "tell"])
+def test_evosax_lapack_calls_stay_unbatched_under_vmap(method, key):
+    """Two batched eighs at once wedged XLA's CPU thread pool (vanilla-ea2c with cma_es hung);
+    under vmap the adapter loops over the batch, so each eigh sees one matrix."""
+    strategy = build("cma_es")
+    keys = jax.random.split(key, 3)
+    states = jax.vmap(lambda k: strategy.init(k, jnp.zeros(NUM_DIMS)))(keys)
+    if method == "ask":
+        jaxpr = jax.make_jaxpr(jax.vmap(strategy.ask))(keys, states)
+    else:
+        population = jnp.zeros((3, 16, NUM_DIMS))
+        jaxpr = jax.make_jaxpr(jax.vmap(strategy.tell))(keys, states, population, jnp.ones((3, 16)))
+    eighs = [eqn for eqn in equations(jaxpr.jaxpr) if eqn.primitive.name == "eigh"]
+    assert eighs
+    assert all(eqn.invars[0].aval.shape == (NUM_DIMS, NUM_DIMS) for eqn in eighs)
+
+
 def test_strategy_std_and_lr_override_the_tuned_defaults(key):
     spec = EVOSAX_STRATEGIES["snes"]
     default = build("snes")

@@ -217,6 +217,11 @@ class EvosaxES:
     evosax minimises, so `tell` negates the fitness. The evosax object is built once, from
     the static fields, and kept out of equality and hashing; its params are rebuilt on each
     call (cheap, and safe to do inside a trace).
+
+    Under `vmap` (the runner's seeds) `ask` and `tell` loop over the batch instead of batching:
+    two batched LAPACK calls at once (CMA-ES's eigendecomposition in `ask` and in `tell`'s
+    replay) wedged XLA's CPU thread pool here (jaxlib 0.10.2, every worker waiting in
+    `ParallelBatchMap`). On CPU, CMA-ES also runs far faster with `OPENBLAS_NUM_THREADS=1`.
     """
 
     name: str
@@ -244,6 +249,8 @@ class EvosaxES:
                 f"{err or 'evosax rejected it'}"
             ) from None
         object.__setattr__(self, "_es", es)
+        object.__setattr__(self, "_ask_state", jax.custom_batching.sequential_vmap(self._ask))
+        object.__setattr__(self, "_tell_state", jax.custom_batching.sequential_vmap(self._tell))
 
     @property
     def params(self) -> Any:
@@ -252,11 +259,19 @@ class EvosaxES:
             params = params.replace(std_init=jnp.asarray(self.std, dtype=jnp.float32))
         return params
 
+    def _ask(self, key: jax.Array, state: Any) -> tuple[jax.Array, Any]:
+        return self._es.ask(key, state, self.params)
+
+    def _tell(self, key: jax.Array, state: Any, population: jax.Array, fitness: jax.Array) -> Any:
+        # Replay `ask`'s state update (see `tell`), then tell the negated fitness.
+        _, state = self._es.ask(key, state, self.params)
+        return self._es.tell(key, population, -fitness, state, self.params)[0]
+
     def init(self, key: jax.Array, mean: jax.Array) -> Any:
         return self._es.init(key, mean, self.params)
 
     def ask(self, key: jax.Array, state: Any) -> jax.Array:
-        population, _ = self._es.ask(key, state, self.params)
+        population, _ = self._ask_state(key, state)
         return population
 
     def tell(self, key: jax.Array, state: Any, population: jax.Array, fitness: jax.Array) -> Any:
@@ -266,10 +281,7 @@ class EvosaxES:
         (CMA-ES caches the eigendecomposition of its covariance). That update does not depend
         on the key for any registered strategy (a test checks it), so it is replayed here.
         """
-        fitness, state = jax.lax.optimization_barrier((fitness, state))
-        _, state = self._es.ask(key, state, self.params)
-        state, _ = self._es.tell(key, population, -fitness, state, self.params)
-        return state
+        return self._tell_state(key, state, population, fitness)
 
     def mean(self, state: Any) -> jax.Array:
         return state.mean

@@ -222,7 +222,11 @@ class EvolutionaryA2C:
     fitness (the CEM-RL pattern) and the next actors are asked from the strategy (again with the
     parent as the elite). Either way, the noise touches only the actor: every member starts
     from a copy of the parent's critic and of both its Adam states (the copies are near the
-    parent, so its moment estimates still fit; the paper does not say).
+    parent, so its moment estimates still fit; the paper does not say). Strategies whose mean
+    update recombines the told points (CMA-ES, Sep-CMA-ES, SimpleES) take in what A2C learned;
+    gradient estimators with zero-sum utilities (OpenAI-ES, SNES, PGPE, ARS) cancel the drift
+    all members share, so their mean follows A2C only through the elite (on CartPole-v0, 4
+    seeds, 5000 episodes: cma_es, snes, open_es hit 200 in 4 of 4 seeds, pgpe in 2 of 4).
 
     The current policy is the selected parent's actor. Initially the parent is a freshly
     initialised learner and the first population is spawned from it.
