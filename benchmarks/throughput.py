@@ -91,20 +91,24 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     config = build_config(algo, "paper")
     algorithm = get_entry(algo).build(config, env, env_params, spec.horizon)
     lanes = parallel_episodes(algo, config)
-    greedy = bool(getattr(config, "greedy_actions", False)) and algo in ("es", "es-best")
+    # ES candidates act greedily (option greedy_actions); A2C learners sample their actions.
+    greedy = algo in ("es", "es-best", "vanilla-ea2c") and bool(
+        getattr(config, "greedy_actions", True)
+    )
     actor, horizon = algorithm.actor, spec.horizon
     obs_dim = int(env.observation_space(env_params).shape[0])
 
     def lane(params, key):
+        # Every lane steps for the whole horizon and every step counts: no masking, no reset
+        # (the physics runs on past a fall, at the same cost), no learning, no evaluation.
         reset_key, policy_key, env_key = jax.random.split(key, 3)
-        obs, state = env.reset(reset_key, env_params)
+        obs, state = env.reset_env(reset_key, env_params)
 
         def body(carry, t):
             obs, state = carry
             action = networks.act(actor, params, obs, jax.random.fold_in(policy_key, t), greedy)
-            obs, state, reward, *_ = env.step(
-                jax.random.fold_in(env_key, t), state, action, env_params
-            )
+            step_key = jax.random.fold_in(env_key, t)
+            obs, state, reward, *_ = env.step_env(step_key, state, action, env_params)
             return (obs, state), reward
 
         return jax.lax.scan(body, (obs, state), jnp.arange(horizon))[1].sum()
@@ -373,7 +377,7 @@ def main() -> None:
     rows = []
     for algo in algos:
         for seeds in seeds_list:
-            ceiling = run_worker("ceiling", algo, seeds, 3)
+            ceiling = run_worker("ceiling", algo, seeds, 5)
             train = run_worker("train", algo, seeds, budgets[algo], "train-only")
             row = {
                 "algo": algo,
