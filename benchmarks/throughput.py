@@ -10,8 +10,9 @@ compilation, training, writing results) are honest. Env steps are *training* env
 runner's accounting: masked steps after an episode's end and evaluation episodes never count.
 
 - **ceiling**: vmapped gymnax rollouts of the algorithm's actor network, no learning, at the
-  algorithm's batch shape (seeds x episodes run side by side) for `horizon` steps with gymnax's
-  auto-reset, so every step computed is an env step (the most this batch shape can give).
+  algorithm's batch shape (seeds x episodes run side by side), every lane calling the policy and
+  `env.step_env` for the whole horizon with no masking and no reset, every step counted: the
+  raw cost of a policy-and-environment step at that batch width.
 - **train-only**: `evoac.runner.train` of the algorithm's paper preset and default budget with
   `early_stop` off and a single one-episode evaluation at the end: the same kind of work as
   Stable-Baselines3's `learn`, which does not evaluate.
@@ -494,7 +495,8 @@ def render(
         "*Steady* excludes compilation (the runner's `wall_time_s - compile_time_s`); "
         "*whole-process* is from interpreter start to exit, in a fresh process. "
         "The ceiling runs the same actor network with no learning at the same batch shape, "
-        "every lane stepping (with auto-reset) for the whole horizon.",
+        "every lane stepping for the whole horizon with no masking, reset or learning, every "
+        "step counted.",
         "",
         "## References",
         "",
