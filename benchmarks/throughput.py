@@ -12,7 +12,8 @@ runner's accounting: masked steps after an episode's end and evaluation episodes
 - **ceiling**: vmapped gymnax rollouts of the algorithm's actor network, no learning, at the
   algorithm's batch shape (seeds x episodes run side by side), every lane calling the policy and
   `env.step_env` for the whole horizon with no masking and no reset, every step counted: the
-  raw cost of a policy-and-environment step at that batch width.
+  raw cost of a policy-and-environment step at that batch width, with the seeds split over the
+  CPU devices as the runner splits them (`evoac.runner.split_devices`).
 - **train-only**: `evoac.runner.train` of the algorithm's paper preset and default budget with
   `early_stop` off and a single one-episode evaluation at the end: the same kind of work as
   Stable-Baselines3's `learn`, which does not evaluate.
@@ -73,6 +74,7 @@ def worker_train(algo: str, seeds: int, budget: int, eval_mode: str) -> dict:
     return {
         "wall_s": summary["wall_time_s"],
         "compile_s": summary["compile_time_s"],
+        "devices": summary["devices"],
         "train_steps": summary["train_steps_total"],
         "train_episodes": int(sum(p["train_episodes"] for p in summary["per_seed"])),
         "eval_episodes": summary["eval_episodes_total"],
@@ -83,10 +85,14 @@ def worker_train(algo: str, seeds: int, budget: int, eval_mode: str) -> dict:
 def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     import jax
     import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
 
     from evoac import networks
     from evoac.envs import make_env
     from evoac.registry import build_config, get_entry
+    from evoac.runner import split_devices
 
     env, env_params, spec = make_env("CartPole-v0")
     config = build_config(algo, "paper")
@@ -116,7 +122,17 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
 
     keys = jax.random.split(jax.random.PRNGKey(0), seeds * lanes).reshape(seeds, lanes, 2)
     params = jax.vmap(jax.vmap(lambda k: networks.init_params(actor, k, obs_dim)))(keys)
-    fn = jax.jit(jax.vmap(jax.vmap(lane)))
+    rollouts = jax.vmap(jax.vmap(lane))
+    # Seeds split over the CPU devices exactly as the runner splits them, so that the ceiling
+    # uses as many cores as training does.
+    devices = split_devices(seeds)
+    if devices > 1:
+        mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))
+        rollouts = jax.shard_map(
+            rollouts, mesh=mesh, in_specs=P("seeds"), out_specs=P("seeds"), check_vma=False
+        )
+        params, keys = jax.device_put((params, keys), NamedSharding(mesh, P("seeds")))
+    fn = jax.jit(rollouts)
     start = time.perf_counter()
     compiled = fn.lower(params, keys).compile()
     compile_s = time.perf_counter() - start
@@ -129,6 +145,7 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     steps = seeds * lanes * horizon
     return {
         "lanes": seeds * lanes,
+        "devices": devices,
         "steps": steps,
         "best_s": best,
         "steps_per_s": steps / best,
@@ -496,7 +513,8 @@ def render(
         "*whole-process* is from interpreter start to exit, in a fresh process. "
         "The ceiling runs the same actor network with no learning at the same batch shape, "
         "every lane stepping for the whole horizon with no masking, reset or learning, every "
-        "step counted.",
+        "step counted. *Devices*: the CPU devices (one per core) the seeds are split over, for "
+        "training and ceiling alike.",
         "",
         "## References",
         "",
@@ -528,18 +546,19 @@ def render(
         "",
         "## Training throughput (train-only: one final evaluation, like SB3's `learn`)",
         "",
-        "| algo | seeds | train env steps | steady steps/s | whole-process steps/s | compile s | "
-        "process s | peak RSS MB | ceiling steps/s | steady / ceiling | steady / SB3 | "
-        "whole-process / SB3 |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| algo | seeds | devices | train env steps | steady steps/s | whole-process steps/s | "
+        "compile s | process s | peak RSS MB | ceiling steps/s | steady / ceiling | "
+        "steady / SB3 | whole-process / SB3 |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in rows:
         t, c = row["train"], row["ceiling"]
         if "error" in t:
-            lines.append(f"| {row['algo']} | {row['seeds']} | error: {t['error']} |" + " |" * 9)
+            lines.append(f"| {row['algo']} | {row['seeds']} | error: {t['error']} |" + " |" * 10)
             continue
         lines.append(
-            f"| {row['algo']} | {row['seeds']} | {t['train_steps']:,} | {fmt(steady(t))} | "
+            f"| {row['algo']} | {row['seeds']} | {t['devices']} | {t['train_steps']:,} | "
+            f"{fmt(steady(t))} | "
             f"{fmt(whole(t))} | {t['compile_s']:.1f} | {t['process_s']:.1f} | {t['rss_mb']:.0f} | "
             f"{fmt(c.get('steps_per_s'))} | {fmt_pct(ratio(steady(t), c.get('steps_per_s')))} | "
             f"{fmt(ratio(steady(t), sb3_rate))}x | {fmt(whole_vs_sb3(t, sb3))}x |"

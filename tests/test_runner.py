@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 from flax import serialization
 
+from evoac.envs import EvoacError
 from evoac.registry import build_config
-from evoac.runner import CURVE_COLUMNS, RunConfig, Trainer, train
+from evoac.runner import CURVE_COLUMNS, RunConfig, Trainer, split_devices, train
 
 TIMING_KEYS = {"wall_time_s", "compile_time_s", "steps_per_s"}
 
@@ -143,4 +144,26 @@ def test_seed_alone_and_chunk_size_do_not_change_results(a2c_batch, tmp_path):
     batched = jax.tree.map(lambda x: x[k], params)
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), single, batched
+    )
+
+
+def test_seeds_split_over_the_most_devices_that_divide_them():
+    assert len(jax.devices()) == 2  # conftest: EVOAC_CPU_DEVICES=2
+    assert [split_devices(n) for n in (1, 2, 7, 8, 100)] == [1, 2, 1, 2, 2]
+    assert split_devices(8, requested=1) == 1
+    with pytest.raises(EvoacError, match="devices=2 does not divide the 7 seeds"):
+        split_devices(7, requested=2)
+    with pytest.raises(EvoacError, match="devices=3 but this process has 2"):
+        split_devices(6, requested=3)
+
+
+def test_one_device_gives_the_results_of_two(a2c_batch, tmp_path):
+    """The 8 seeds on 2 devices (4 each) equal the same 8 seeds on one device."""
+    summary, rows, params = a2c_batch
+    one = run(tmp_path, A2C_OVERRIDES, **A2C_RUN, devices=1)
+    assert (summary["devices"], one[0]["devices"]) == (2, 1)
+    assert one[0]["per_seed"] == summary["per_seed"]
+    assert one[1] == rows
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), one[2], params
     )

@@ -9,10 +9,35 @@ from __future__ import annotations
 import os
 import sys
 
-XLA_CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
-"""Flags added to `XLA_FLAGS` unless that flag is already set there: the legacy loop emitters
-compile the training programs in about half the time of the newer fusion emitters and run them
-about as fast (benchmarks/README.md); compile time is most of a short run."""
+CPU_DEVICES_ENV = "EVOAC_CPU_DEVICES"
+"""How many CPU devices JAX gets (default: one per core this process may use)."""
+
+
+def cpu_device_count() -> int:
+    """`$EVOAC_CPU_DEVICES`, else the cores this process may run on."""
+    setting = os.environ.get(CPU_DEVICES_ENV, "").strip()
+    if setting.isdigit() and int(setting) > 0:
+        return int(setting)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def xla_cpu_flags() -> tuple[str, ...]:
+    """Flags added to `XLA_FLAGS` unless that flag is already set there.
+
+    - The legacy loop emitters compile the training programs in about half the time of the
+      newer fusion emitters and run them about as fast (benchmarks/README.md); compile time
+      is most of a short run.
+    - One CPU device per core: XLA runs one device's program on about one core, so the runner
+      splits the seeds over the devices (`RunConfig.devices`) to use every core.
+    """
+    return (
+        "--xla_cpu_use_fusion_emitters=false",
+        f"--xla_force_host_platform_device_count={cpu_device_count()}",
+    )
+
 
 TESTED_JAXLIB = ((0, 10),)
 """jaxlib releases known to have those flags: XLA aborts the process on a flag it does not know."""
@@ -33,7 +58,7 @@ def _backend_started() -> bool:
 
 
 def add_xla_cpu_flags() -> None:
-    """Add `XLA_CPU_FLAGS` to `XLA_FLAGS`, which JAX reads when it starts its CPU backend.
+    """Add `xla_cpu_flags()` to `XLA_FLAGS`, which JAX reads when it starts its CPU backend.
 
     If the backend already runs (JAX computed before evoac was imported), it is too late for
     this process; then `EVOAC_XLA_FLAGS=0` is set instead, so that the evoac processes it
@@ -50,7 +75,7 @@ def add_xla_cpu_flags() -> None:
     if version not in TESTED_JAXLIB:
         return
     current = os.environ.get("XLA_FLAGS", "")
-    added = [flag for flag in XLA_CPU_FLAGS if flag.split("=")[0] not in current]
+    added = [flag for flag in xla_cpu_flags() if flag.split("=")[0] not in current]
     if not added:
         return
     if _backend_started():

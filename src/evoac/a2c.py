@@ -158,17 +158,16 @@ class A2C:
     def update(self, state: A2CState, batch: Trajectory) -> tuple[A2CState, dict]:
         """One Adam step of actor and critic on a batch of episodes."""
 
-        def actor_objective(actor_params):
-            actor_loss, _, aux = self.losses(actor_params, state.critic_params, batch)
-            return actor_loss, aux
+        def objective(params):
+            # One pass for both gradients: the advantages are stop-gradient, so the actor's
+            # gradient comes from the actor loss alone and the critic's from the value loss.
+            actor_loss, value_loss, aux = self.losses(*params, batch)
+            return actor_loss + value_loss, aux
 
-        def critic_objective(critic_params):
-            return self.losses(state.actor_params, critic_params, batch)[1]
-
-        (_, (policy_loss, value_loss, entropy)), actor_grads = jax.value_and_grad(
-            actor_objective, has_aux=True
-        )(state.actor_params)
-        critic_grads = jax.grad(critic_objective)(state.critic_params)
+        params = (state.actor_params, state.critic_params)
+        (actor_grads, critic_grads), (policy_loss, value_loss, entropy) = jax.grad(
+            objective, has_aux=True
+        )(params)
         actor_updates, actor_opt_state = self.actor_opt.update(
             actor_grads, state.actor_opt_state, state.actor_params
         )

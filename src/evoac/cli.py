@@ -74,6 +74,10 @@ def train(
         int,
         typer.Option(help="evaluation blocks per compiled chunk; checkpoint after each [~20]"),
     ] = 0,
+    devices: Annotated[
+        int,
+        typer.Option(help="devices the seeds are split over (0: the most that divide the seeds)"),
+    ] = 0,
     resume: Annotated[
         Path | None,
         typer.Option(
@@ -117,6 +121,7 @@ def train(
         eval_episodes=eval_episodes,
         early_stop=early_stop,
         chunk_blocks=chunk_blocks,
+        devices=devices,
     )
     if out is None:
         out = Path("runs") / f"{algo}-{env}-{datetime.now():%Y%m%d-%H%M%S}"

@@ -36,6 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from evoac import analysis, networks
 from evoac.config import from_dict, option, to_dict, validate
@@ -58,6 +60,9 @@ class RunConfig:
     eval_greedy: bool = option(True, "evaluate the greedy (argmax) policy")
     early_stop: bool = option(True, "a seed stops training once it is solved and hit")
     chunk_blocks: int = option(0, "eval blocks per compiled chunk (0: about 20 chunks)", low=0)
+    devices: int = option(
+        0, "devices the seeds are split over (0: the most, up to all, that divide the seeds)", low=0
+    )
 
 
 MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
@@ -79,6 +84,29 @@ class SeedCarry(struct.PyTreeNode):
     solved: jax.Array
     diverged: jax.Array
     diverged_iteration: jax.Array  # numbered as in curves.csv (from 1); -1 if not diverged
+
+
+def split_devices(num_seeds: int, requested: int = 0) -> int:
+    """How many devices `num_seeds` seeds are split over: each device trains the same number.
+
+    `requested` 0 takes the most devices, up to all of them, that divide the seeds evenly
+    (100 seeds on 2 CPU devices: 2 x 50; 7 seeds: 1 x 7). Results depend on this number only
+    through floating-point rounding (a batch of 50 compiles to other vector code than one of
+    100), so the summary records it and `devices=N` pins it.
+    """
+    available = len(jax.devices())
+    if requested > available:
+        raise EvoacError(
+            f"devices={requested} but this process has {available}; use 0 (all) or at most "
+            f"{available} (more CPU devices: EVOAC_CPU_DEVICES=N before starting Python)"
+        )
+    if requested:
+        if num_seeds % requested:
+            raise EvoacError(
+                f"devices={requested} does not divide the {num_seeds} seeds; use a divisor or 0"
+            )
+        return requested
+    return max(d for d in range(1, min(available, num_seeds) + 1) if num_seeds % d == 0)
 
 
 def _all_finite(tree: Any) -> jax.Array:
@@ -144,7 +172,20 @@ class Trainer:
         self.total_blocks = math.ceil(self.total_iterations / self.iterations_per_block)
         self.chunk_blocks = run.chunk_blocks or max(1, math.ceil(self.total_blocks / 20))
         self.seeds = list(range(run.seed, run.seed + run.num_seeds))
-        self._chunk_fn = jax.jit(self._chunk, donate_argnums=0)
+        self.num_devices = split_devices(run.num_seeds, run.devices)
+        self.mesh = Mesh(np.array(jax.devices()[: self.num_devices]), ("seeds",))
+        chunk = self._chunk
+        if self.num_devices > 1:
+            # Each device runs the whole chunk on its own seeds: no communication, and a
+            # device whose seeds have all stopped skips its blocks.
+            chunk = jax.shard_map(
+                chunk,
+                mesh=self.mesh,
+                in_specs=(P("seeds"), P()),
+                out_specs=(P("seeds"), P(None, "seeds")),
+                check_vma=False,
+            )
+        self._chunk_fn = jax.jit(chunk, donate_argnums=0)
 
     # ---- pure, compiled part -------------------------------------------------------------
     def init_carry(self, seed: jax.Array) -> SeedCarry:
@@ -244,7 +285,12 @@ class Trainer:
 
     # ---- host side -------------------------------------------------------------------------
     def initial_carries(self) -> SeedCarry:
-        return jax.jit(jax.vmap(self.init_carry))(jnp.asarray(self.seeds, dtype=jnp.uint32))
+        carries = jax.jit(jax.vmap(self.init_carry))(jnp.asarray(self.seeds, dtype=jnp.uint32))
+        return self.place(carries)
+
+    def place(self, carries: SeedCarry) -> SeedCarry:
+        """Put every seed's carry on the device that trains it."""
+        return jax.device_put(carries, NamedSharding(self.mesh, P("seeds")))
 
     def compile(self, carries: SeedCarry) -> tuple[Any, float]:
         """The compiled chunk and the seconds compiling took (0 when reused).
@@ -441,6 +487,7 @@ def build_summary(
         },
         "wall_time_s": wall,
         "compile_time_s": compile_s,
+        "devices": trainer.num_devices,
         "train_steps_total": steps_total,
         "eval_episodes_total": int(sum(p["eval_episodes"] for p in per_seed)),
         "steps_per_s": steps_total / train_wall,
@@ -823,7 +870,7 @@ def _execute(
         checkpoint = load_checkpoint(out, trainer, digest)
         resumes = 1
         if checkpoint is not None:
-            carries, history = checkpoint.carries, checkpoint.history
+            carries, history = trainer.place(checkpoint.carries), checkpoint.history
             next_block = checkpoint.next_block
             elapsed_before, compile_s = checkpoint.elapsed_s, checkpoint.compile_s
             resumes = checkpoint.resumes + 1
