@@ -62,7 +62,7 @@ print(json.dumps(results))
 # the columns issue 2 lists for curves.csv
 CURVE_COLUMNS = (
     "seed", "iteration", "train_episodes", "train_steps", "return_mean", "return_max",
-    "eval_return_mean",
+    "eval_return_mean", "confirm_return_mean",
 )  # fmt: skip
 
 TRAIN_ARGS = [

@@ -13,7 +13,7 @@ from flax import serialization
 
 from evoac.envs import EvoacError
 from evoac.registry import build_config
-from evoac.runner import CURVE_COLUMNS, RunConfig, Trainer, split_devices, train
+from evoac.runner import CURVE_COLUMNS, History, RunConfig, Trainer, split_devices, train
 
 TIMING_KEYS = {"wall_time_s", "compile_time_s", "steps_per_s"}
 
@@ -166,4 +166,56 @@ def test_one_device_gives_the_results_of_two(a2c_batch, tmp_path):
     assert one[1] == rows
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), one[2], params
+    )
+
+
+def test_a_failed_confirmation_keeps_a_passing_evaluation_from_solving():
+    """Fixed rows: solved is the first evaluation that passes and whose confirmation passes."""
+    history = History(
+        rows=[
+            {"seed": 0, "train_episodes": 50, "eval_return_mean": -120.0},
+            {"seed": 0, "train_episodes": 100, "eval_return_mean": -109.0,
+             "confirm_return_mean": -112.0},
+            {"seed": 0, "train_episodes": 150, "eval_return_mean": -108.0,
+             "confirm_return_mean": -109.5},
+            {"seed": 1, "train_episodes": 50, "eval_return_mean": -109.0},  # no confirmation
+        ]
+    )  # fmt: skip
+    history.mark_solved(0, -110.0)
+    history.mark_solved(1, -110.0)
+    assert history.solved == {0: 150, 1: 50}
+
+
+def test_confirmation_is_charged_only_where_an_evaluation_passed(tmp_path):
+    """es-best on CartPole passes its 5-episode evaluations early; each pass costs 20 more."""
+    summary, rows, _ = run(
+        tmp_path, algo="es-best", num_seeds=2, max_episodes=500, eval_every=50, eval_episodes=5,
+        early_stop=False, confirm_episodes=20,
+    )  # fmt: skip
+    assert summary["confirm_episodes"] == 20
+    for seed in summary["per_seed"]:
+        mine = [r for r in seed_rows(rows, seed["seed"]) if r["eval_return_mean"] != ""]
+        confirmed = [r for r in mine if r["confirm_return_mean"] != ""]
+        passed = [r for r in mine if float(r["eval_return_mean"]) >= 195.0]
+        assert confirmed == passed and passed  # confirmed exactly where the evaluation passed
+        assert seed["eval_episodes"] == 5 * len(mine) + 20 * len(confirmed)
+        first = next(
+            r for r in confirmed if float(r["confirm_return_mean"]) >= 195.0
+        )  # the first pass whose confirmation holds is the solve
+        assert seed["solved_episodes"] == int(first["train_episodes"])
+
+
+def test_mountaincar_confirms_by_default_and_cartpole_does_not():
+    mountaincar = Trainer(
+        RunConfig(algo="es", env_id="MountainCar-v0"), build_config("es", "paper")
+    )
+    cartpole = Trainer(RunConfig(algo="es"), build_config("es", "paper"))
+    off = Trainer(
+        RunConfig(algo="es", env_id="MountainCar-v0", confirm_episodes=0),
+        build_config("es", "paper"),
+    )
+    assert (mountaincar.confirm_episodes, cartpole.confirm_episodes, off.confirm_episodes) == (
+        500,
+        0,
+        0,
     )

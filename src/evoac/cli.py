@@ -74,6 +74,13 @@ def train(
         int,
         typer.Option(help="evaluation blocks per compiled chunk; checkpoint after each [~20]"),
     ] = 0,
+    confirm_episodes: Annotated[
+        int,
+        typer.Option(
+            help="fresh episodes that must confirm a passing evaluation before a seed is "
+            "solved (0: none; -1: the env's default, 500 on MountainCar-v0)"
+        ),
+    ] = -1,
     devices: Annotated[
         int,
         typer.Option(help="devices the seeds are split over (0: the most that divide the seeds)"),
@@ -121,6 +128,7 @@ def train(
         eval_episodes=eval_episodes,
         early_stop=early_stop,
         chunk_blocks=chunk_blocks,
+        confirm_episodes=confirm_episodes,
         devices=devices,
     )
     if out is None:

@@ -40,6 +40,11 @@ class EnvSpec:
     solve_score: float
     """Solved: the 100-episode evaluation mean of the current policy reaches this."""
     description: str
+    confirm_episodes: int = 0
+    """Default of `RunConfig.confirm_episodes`: fresh episodes that must confirm a passing
+    evaluation. MountainCar's returns spread widely (std about 15), so a policy that passes
+    one 100-episode evaluation is often only lucky on it: its mean on other start states is
+    below the solve score (benchmarks of the mountaincar presets, README)."""
 
 
 ENV_SPECS: dict[str, EnvSpec] = {
@@ -55,7 +60,13 @@ ENV_SPECS: dict[str, EnvSpec] = {
         ),
         EnvSpec("CartPole-v1", "CartPole-v1", 500, 500.0, 475.0, "CartPole, 500-step limit"),
         EnvSpec(
-            "MountainCar-v0", "MountainCar-v0", 200, -110.0, -110.0, "MountainCar, sparse reward"
+            "MountainCar-v0",
+            "MountainCar-v0",
+            200,
+            -110.0,
+            -110.0,
+            "MountainCar, sparse reward",
+            confirm_episodes=500,
         ),
         EnvSpec("Acrobot-v1", "Acrobot-v1", 500, -100.0, -100.0, "Acrobot, swing-up"),
     )

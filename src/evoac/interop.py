@@ -46,17 +46,26 @@ def make_gymnasium_env(env_id: str, render_mode: str | None = None) -> Any:
     return env
 
 
-def episode_seeds(eval_seed: int, episodes: int) -> list[int]:
-    """Start-state seeds of the evaluation episodes; every trained seed gets the same ones."""
-    return [int(s) for s in np.random.SeedSequence(eval_seed).generate_state(episodes)]
+def episode_seeds(eval_seed: int, episodes: int, trained_seed: int = 0) -> list[int]:
+    """Start-state seeds of one trained seed's evaluation episodes.
+
+    Every trained seed gets its own draw (as in the gymnax backend), so the per-seed scores are
+    independent estimates: with one shared set of start states, a set that happens to be hard
+    moves every seed's score the same way, the standard error over seeds understates the
+    uncertainty, and the per-seed solved flags rise and fall together.
+    """
+    sequence = np.random.SeedSequence([eval_seed, trained_seed])
+    return [int(s) for s in sequence.generate_state(episodes)]
 
 
-def gymnasium_returns(policy: Policy, env_id: str, episodes: int, eval_seed: int = 0) -> np.ndarray:
+def gymnasium_returns(
+    policy: Policy, env_id: str, episodes: int, eval_seed: int = 0, trained_seed: int = 0
+) -> np.ndarray:
     """Undiscounted return of each of `episodes` Gymnasium episodes of `policy`."""
     env = make_gymnasium_env(env_id)
     returns = []
     try:
-        for start in episode_seeds(eval_seed, episodes):
+        for start in episode_seeds(eval_seed, episodes, trained_seed):
             obs, _ = env.reset(seed=start)
             total, done = 0.0, False
             while not done:
@@ -129,6 +138,7 @@ def evaluate_run(
                     trained.run.env_id,
                     episodes,
                     eval_seed,
+                    trained_seed=seed,
                 )
                 for seed in trained.seeds
             ]

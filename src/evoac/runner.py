@@ -60,6 +60,12 @@ class RunConfig:
     eval_greedy: bool = option(True, "evaluate the greedy (argmax) policy")
     early_stop: bool = option(True, "a seed stops training once it is solved and hit")
     chunk_blocks: int = option(0, "eval blocks per compiled chunk (0: about 20 chunks)", low=0)
+    confirm_episodes: int = option(
+        -1,
+        "fresh episodes a passing evaluation must also pass before a seed counts as solved "
+        "(0: none; -1: the environment's default, 500 on MountainCar-v0, else 0)",
+        low=-1,
+    )
     devices: int = option(
         0, "devices the seeds are split over (0: the most, up to all, that divide the seeds)", low=0
     )
@@ -167,6 +173,9 @@ class Trainer:
                 f"({per_iteration} episodes); use at least {per_iteration}"
             )
         self.episodes_per_iteration = per_iteration
+        self.confirm_episodes = (
+            self.spec.confirm_episodes if run.confirm_episodes < 0 else run.confirm_episodes
+        )
         self.total_iterations = run.max_episodes // per_iteration
         self.iterations_per_block = max(1, math.ceil(run.eval_every / per_iteration))
         self.total_blocks = math.ceil(self.total_iterations / self.iterations_per_block)
@@ -241,8 +250,8 @@ class Trainer:
         }
         return carry, record
 
-    def evaluate(self, actor_params: Any, key: jax.Array) -> jax.Array:
-        """Mean return of the current policy over `eval_episodes` episodes."""
+    def evaluate(self, actor_params: Any, key: jax.Array, episodes: int | None = None) -> jax.Array:
+        """Mean return of the current policy over `episodes` (default `eval_episodes`)."""
         actor = self.algorithm.actor
         greedy = self.run.eval_greedy
 
@@ -250,8 +259,9 @@ class Trainer:
             return networks.act(actor, actor_params, obs, k, greedy=greedy)
 
         returns, _ = episode_returns(
-            self.env, self.env_params, policy, key, self.spec.horizon, self.run.eval_episodes
-        )
+            self.env, self.env_params, policy, key, self.spec.horizon,
+            episodes or self.run.eval_episodes,
+        )  # fmt: skip
         return returns.mean()
 
     def _block(self, carry: SeedCarry, block: jax.Array) -> tuple[SeedCarry, dict]:
@@ -263,11 +273,24 @@ class Trainer:
         )
         evaluated = was_training & ~carry.diverged
         eval_return = jnp.where(evaluated, eval_return, jnp.nan)
+        passed = evaluated & (eval_return >= self.spec.solve_score)
+        eval_episodes = evaluated * self.run.eval_episodes
+        confirm_return = jnp.full_like(eval_return, jnp.nan)
+        if self.confirm_episodes:
+            # Computed for every seed (vmapped), used and charged only where the evaluation
+            # passed; its start states are not the evaluation's.
+            confirm_key = jax.random.fold_in(jax.random.fold_in(carry.eval_key, block), 1)
+            confirm_return = self.evaluate(
+                self.algorithm.policy_params(carry.algo_state), confirm_key, self.confirm_episodes
+            )
+            confirm_return = jnp.where(passed, confirm_return, jnp.nan)
+            passed = passed & (confirm_return >= self.spec.solve_score)
+            eval_episodes += jnp.isfinite(confirm_return) * self.confirm_episodes
         carry = carry.replace(
-            eval_episodes=carry.eval_episodes + evaluated * self.run.eval_episodes,
-            solved=carry.solved | (evaluated & (eval_return >= self.spec.solve_score)),
+            eval_episodes=carry.eval_episodes + eval_episodes, solved=carry.solved | passed
         )
-        return carry, {"iterations": records, "eval_return": eval_return, "evaluated": evaluated}
+        out = {"iterations": records, "eval_return": eval_return, "evaluated": evaluated}
+        return carry, out | {"confirm_return": confirm_return}
 
     def _chunk(self, carries: SeedCarry, first_block: jax.Array) -> tuple[SeedCarry, dict]:
         def body(carries, offset):
@@ -330,6 +353,7 @@ class History:
         its = jax.tree.map(np.asarray, out["iterations"])
         evaluated = np.asarray(out["evaluated"])
         eval_return = np.asarray(out["eval_return"])
+        confirm_return = np.asarray(out["confirm_return"])
         num_blocks, _, per_block = its["active"].shape
         for b in range(num_blocks):
             for s, seed in enumerate(seeds):
@@ -345,6 +369,7 @@ class History:
                         "return_mean": float(its["return_mean"][b, s, j]),
                         "return_max": float(its["return_max"][b, s, j]),
                         "eval_return_mean": None,
+                        "confirm_return_mean": None,
                     }
                     self.rows.append(row)
                     last_row = row
@@ -354,12 +379,19 @@ class History:
                 if evaluated[b, s] and last_row is not None:
                     value = float(eval_return[b, s])
                     last_row["eval_return_mean"] = value
+                    if np.isfinite(confirm_return[b, s]):
+                        last_row["confirm_return_mean"] = float(confirm_return[b, s])
                     self.final_eval[seed] = value
 
     def mark_solved(self, seed: int, solve_score: float) -> None:
         for row in self.rows:
             evaluated = row["seed"] == seed and row["eval_return_mean"] is not None
-            if evaluated and row["eval_return_mean"] >= solve_score:
+            confirm = row.get("confirm_return_mean")  # None: not asked for (or not passed)
+            if (
+                evaluated
+                and row["eval_return_mean"] >= solve_score
+                and (confirm is None or confirm >= solve_score)
+            ):
                 self.solved[seed] = row["train_episodes"]
                 return
 
@@ -401,6 +433,7 @@ CURVE_COLUMNS = (
     "return_mean",
     "return_max",
     "eval_return_mean",
+    "confirm_return_mean",
 )
 
 
@@ -487,6 +520,7 @@ def build_summary(
         },
         "wall_time_s": wall,
         "compile_time_s": compile_s,
+        "confirm_episodes": trainer.confirm_episodes,
         "devices": trainer.num_devices,
         "train_steps_total": steps_total,
         "eval_episodes_total": int(sum(p["eval_episodes"] for p in per_seed)),
