@@ -171,8 +171,8 @@ def test_one_device_gives_the_results_of_two(a2c_batch, tmp_path):
 
 def test_a_failed_confirmation_keeps_a_passing_evaluation_from_solving():
     """Fixed rows: solved is the first evaluation that passes and whose confirmation passes."""
-    history = History(
-        rows=[
+    history = History.from_rows(
+        [
             {"seed": 0, "train_episodes": 50, "eval_return_mean": -120.0},
             {"seed": 0, "train_episodes": 100, "eval_return_mean": -109.0,
              "confirm_return_mean": -112.0},

@@ -338,62 +338,112 @@ class Trainer:
         return compiled, seconds
 
 
+_INT_COLUMNS = ("seed", "iteration", "train_episodes", "train_steps")
+_FLOAT_COLUMNS = ("return_mean", "return_max", "eval_return_mean", "confirm_return_mean")
+ROW_COLUMNS = _INT_COLUMNS + _FLOAT_COLUMNS
+"""One row per seed per training iteration; NaN where a row has no evaluation (confirmation)."""
+
+
+def _empty_columns() -> dict[str, np.ndarray]:
+    return {
+        name: np.zeros(0, np.int64 if name in _INT_COLUMNS else np.float64) for name in ROW_COLUMNS
+    }
+
+
 @dataclass
 class History:
-    """Host-side record of a run: per-seed rows of iterations and evaluations."""
+    """Host-side record of a run: per-seed rows of iterations and evaluations.
 
-    rows: list[dict] = dataclasses.field(default_factory=list)
+    Rows are kept as columns (`ROW_COLUMNS`, numpy arrays in the order of the chunks) so
+    that appending a chunk, checkpointing and finding the solve cost numpy time, not a Python
+    loop per row: a 100-seed A2C run has 100,000 rows.
+    """
+
+    columns: dict[str, np.ndarray] = dataclasses.field(default_factory=_empty_columns)
     first_hit: dict[int, int | None] = dataclasses.field(default_factory=dict)
     first_hit_iteration: dict[int, int | None] = dataclasses.field(default_factory=dict)
     solved: dict[int, int | None] = dataclasses.field(default_factory=dict)
     final_eval: dict[int, float | None] = dataclasses.field(default_factory=dict)
 
+    PER_SEED = ("first_hit", "first_hit_iteration", "solved", "final_eval")
+
+    @classmethod
+    def from_rows(cls, rows: list[dict]) -> History:
+        """A history of the given rows (a missing float is NaN, a missing int 0); for tests."""
+        columns = {
+            name: np.asarray(
+                [row.get(name, np.nan if name in _FLOAT_COLUMNS else 0) for row in rows],
+                dtype=np.int64 if name in _INT_COLUMNS else np.float64,
+            )
+            for name in ROW_COLUMNS
+        }
+        return cls(columns=columns)
+
+    def __len__(self) -> int:
+        return len(self.columns["seed"])
+
     def add_chunk(self, seeds: list[int], out: dict, threshold: float) -> None:
-        """Append the records of one chunk (arrays `[blocks, seeds, ...]`)."""
-        its = jax.tree.map(np.asarray, out["iterations"])
-        evaluated = np.asarray(out["evaluated"])
-        eval_return = np.asarray(out["eval_return"])
-        confirm_return = np.asarray(out["confirm_return"])
-        num_blocks, _, per_block = its["active"].shape
-        for b in range(num_blocks):
-            for s, seed in enumerate(seeds):
-                last_row = None
-                for j in range(per_block):
-                    if not its["active"][b, s, j]:
-                        continue
-                    row = {
-                        "seed": seed,
-                        "iteration": int(its["iteration"][b, s, j]),
-                        "train_episodes": int(its["train_episodes"][b, s, j]),
-                        "train_steps": int(its["train_steps"][b, s, j]),
-                        "return_mean": float(its["return_mean"][b, s, j]),
-                        "return_max": float(its["return_max"][b, s, j]),
-                        "eval_return_mean": None,
-                        "confirm_return_mean": None,
-                    }
-                    self.rows.append(row)
-                    last_row = row
-                    if self.first_hit.get(seed) is None and row["return_max"] >= threshold:
-                        self.first_hit[seed] = row["train_episodes"]
-                        self.first_hit_iteration[seed] = row["iteration"]
-                if evaluated[b, s] and last_row is not None:
-                    value = float(eval_return[b, s])
-                    last_row["eval_return_mean"] = value
-                    if np.isfinite(confirm_return[b, s]):
-                        last_row["confirm_return_mean"] = float(confirm_return[b, s])
-                    self.final_eval[seed] = value
+        """Append the records of one chunk (arrays `[blocks, seeds, iterations per block]`)."""
+        its = {name: np.asarray(value) for name, value in out["iterations"].items()}
+        active = its["active"]
+        blocks, num_seeds, per_block = active.shape
+        # A block's evaluation (and confirmation) goes on the seed's last active iteration.
+        last = per_block - 1 - np.argmax(active[..., ::-1], axis=-1)
+        on_last = np.arange(per_block) == last[..., None]
+        evaluated = on_last & active & np.asarray(out["evaluated"])[..., None]
+        full = (blocks, num_seeds, per_block)
+
+        def on_rows(per_block_value: Any) -> np.ndarray:
+            return np.where(evaluated, np.asarray(per_block_value)[..., None], np.nan)
+
+        chunk = {
+            "seed": np.broadcast_to(np.asarray(seeds, np.int64)[None, :, None], full),
+            **{name: its[name] for name in ROW_COLUMNS[1:6]},
+            "eval_return_mean": on_rows(out["eval_return"]),
+            "confirm_return_mean": on_rows(out["confirm_return"]),
+        }
+        keep = active.ravel()
+        new = {
+            name: np.ravel(value)[keep].astype(self.columns[name].dtype)
+            for name, value in chunk.items()
+        }
+        hit_rows = np.flatnonzero(new["return_max"] >= threshold)
+        hit_seeds, first = np.unique(new["seed"][hit_rows], return_index=True)
+        for seed, row in zip(hit_seeds.tolist(), hit_rows[first].tolist(), strict=True):
+            if self.first_hit.get(seed) is None:
+                self.first_hit[seed] = int(new["train_episodes"][row])
+                self.first_hit_iteration[seed] = int(new["iteration"][row])
+        eval_rows = np.flatnonzero(~np.isnan(new["eval_return_mean"]))[::-1]
+        eval_seeds, latest = np.unique(new["seed"][eval_rows], return_index=True)
+        for seed, row in zip(eval_seeds.tolist(), eval_rows[latest].tolist(), strict=True):
+            self.final_eval[seed] = float(new["eval_return_mean"][row])
+        self.columns = {
+            name: np.concatenate([self.columns[name], new[name]]) for name in ROW_COLUMNS
+        }
 
     def mark_solved(self, seed: int, solve_score: float) -> None:
-        for row in self.rows:
-            evaluated = row["seed"] == seed and row["eval_return_mean"] is not None
-            confirm = row.get("confirm_return_mean")  # None: not asked for (or not passed)
-            if (
-                evaluated
-                and row["eval_return_mean"] >= solve_score
-                and (confirm is None or confirm >= solve_score)
-            ):
-                self.solved[seed] = row["train_episodes"]
-                return
+        """Solved at the first evaluation that reached `solve_score`, and its confirmation too
+        (a NaN confirmation: none was asked for)."""
+        c = self.columns
+        confirm = c["confirm_return_mean"]
+        passed = (
+            (c["seed"] == seed)
+            & (c["eval_return_mean"] >= solve_score)
+            & (np.isnan(confirm) | (confirm >= solve_score))
+        )
+        rows = np.flatnonzero(passed)
+        if rows.size:
+            self.solved[seed] = int(c["train_episodes"][rows[0]])
+
+    def latest(self, count: int) -> dict[int, dict[str, float]]:
+        """Each seed's most recent row among the last `count` rows (for the progress bar)."""
+        seeds = self.columns["seed"][-count:].tolist()
+        means = self.columns["return_mean"][-count:].tolist()
+        maxima = self.columns["return_max"][-count:].tolist()
+        return {
+            seed: {"return_mean": mean, "return_max": best}
+            for seed, mean, best in zip(seeds, means, maxima, strict=True)
+        }
 
 
 def _atomic_write(path: Path, data: bytes | str) -> None:
@@ -425,26 +475,27 @@ def versions() -> dict[str, str]:
     return found
 
 
-CURVE_COLUMNS = (
-    "seed",
-    "iteration",
-    "train_episodes",
-    "train_steps",
-    "return_mean",
-    "return_max",
-    "eval_return_mean",
-    "confirm_return_mean",
-)
+CURVE_COLUMNS = ROW_COLUMNS
 
 
-def curves_csv(rows: list[dict], columns: tuple[str, ...] = CURVE_COLUMNS) -> str:
+def curves_csv(history: History, generational: bool = False) -> str:
+    """curves.csv: one row per seed and iteration, sorted; empty where no evaluation was."""
+    columns = CURVE_COLUMNS
+    if generational:  # one iteration is one generation
+        columns = (*CURVE_COLUMNS[:2], "generation", *CURVE_COLUMNS[2:])
+    c = history.columns
+    order = np.lexsort((c["iteration"], c["seed"]))
+
+    def cells(name: str) -> list:
+        values = c["iteration" if name == "generation" else name][order].tolist()
+        if name in _FLOAT_COLUMNS:
+            return ["" if v != v else v for v in values]
+        return values
+
     buffer = io.StringIO()
-    writer = csv.DictWriter(
-        buffer, fieldnames=list(columns), extrasaction="ignore", lineterminator="\n"
-    )
-    writer.writeheader()
-    for row in sorted(rows, key=lambda r: (r["seed"], r["iteration"])):
-        writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in columns})
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    writer.writerows(zip(*(cells(name) for name in columns), strict=True))
     return buffer.getvalue()
 
 
@@ -533,11 +584,7 @@ def save_results(
 ) -> None:
     policy = jax.vmap(trainer.algorithm.policy_params)(carries.algo_state)
     _atomic_write(out / "policy_params.msgpack", serialization.to_bytes(jax.device_get(policy)))
-    rows, columns = history.rows, CURVE_COLUMNS
-    if trainer.entry.generational:  # one iteration is one generation
-        rows = [{**row, "generation": row["iteration"]} for row in rows]
-        columns = (*CURVE_COLUMNS[:2], "generation", *CURVE_COLUMNS[2:])
-    _atomic_write(out / "curves.csv", curves_csv(rows, columns))
+    _atomic_write(out / "curves.csv", curves_csv(history, trainer.entry.generational))
     _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
 
 
@@ -551,7 +598,7 @@ def save_results(
 # `fold_in(train_key, iteration)`, block keys `fold_in(eval_key, block)`).
 
 CHECKPOINT_FILE = "checkpoint.msgpack"
-CHECKPOINT_FORMAT = "evoac-checkpoint/1"
+CHECKPOINT_FORMAT = "evoac-checkpoint/2"
 RUN_FILES = (
     "summary.json",  # first: removing it first means a half-removed run never looks finished
     "config.json",
@@ -677,12 +724,14 @@ def _read_checkpoint(out: Path, label: str) -> dict | None:
         payload = serialization.msgpack_restore(path.read_bytes())
     except Exception as err:  # msgpack raises several unrelated types on bad input
         raise EvoacError(f"{where} ({type(err).__name__}){hint}") from None
-    keys = {"format", "digest", "next_block", "total_blocks", "leaves", "history"}
-    if not isinstance(payload, dict) or not keys <= set(payload):
+    keys = {"digest", "next_block", "total_blocks", "leaves", "history", "history_columns"}
+    if not isinstance(payload, dict) or "format" not in payload:
         raise EvoacError(f"{where} (missing fields){hint}")
     if payload["format"] != CHECKPOINT_FORMAT:
         found = payload["format"]
         raise EvoacError(f"{where} (format {found!r}, expected {CHECKPOINT_FORMAT}){hint}")
+    if not keys <= set(payload):
+        raise EvoacError(f"{where} (missing fields){hint}")
     return payload
 
 
@@ -744,7 +793,8 @@ def save_checkpoint(
         "compile_s": float(compile_s),
         "resumes": int(resumes),
         "leaves": {str(i): _to_host(x) for i, x in enumerate(leaves)},
-        "history": json.dumps(dataclasses.asdict(history)),
+        "history": json.dumps({name: getattr(history, name) for name in History.PER_SEED}),
+        "history_columns": history.columns,
     }
     _atomic_write(out / CHECKPOINT_FILE, serialization.msgpack_serialize(payload))
 
@@ -786,18 +836,20 @@ def load_checkpoint(
         leaves.append(jax.random.wrap_key_data(value) if is_key else jnp.asarray(value))
     try:
         fields = json.loads(payload["history"])
-        names = {f.name for f in dataclasses.fields(History)}
-        if set(fields) != names:
+        columns = payload["history_columns"]
+        if set(fields) != set(History.PER_SEED) or set(columns) != set(ROW_COLUMNS):
             raise ValueError("history fields")
+        lengths = {len(np.asarray(columns[name])) for name in ROW_COLUMNS}
+        if len(lengths) != 1:
+            raise ValueError("history columns")
+        empty = _empty_columns()
         # JSON turns the int seed keys of the per-seed dicts into strings.
         history = History(
-            **{
-                name: {int(k): v for k, v in value.items()} if isinstance(value, dict) else value
-                for name, value in fields.items()
-            }
+            columns={name: np.asarray(columns[name], empty[name].dtype) for name in ROW_COLUMNS},
+            **{name: {int(k): v for k, v in fields[name].items()} for name in History.PER_SEED},
         )
         next_block = int(payload["next_block"])
-    except (TypeError, ValueError, AttributeError):
+    except (TypeError, ValueError, AttributeError, KeyError):
         raise EvoacError(f"{where} is corrupt (history); delete it to restart") from None
     return Checkpoint(
         carries=jax.tree.unflatten(treedef, leaves),
@@ -921,7 +973,7 @@ def _execute(
         compiled, seconds = trainer.compile(carries)
         compile_s += seconds
     with _progress(progress, trainer) as bar:
-        if history.rows:
+        if len(history):
             bar.update(trainer, carries, history)
         while compiled is not None and pending():
             carries, out_chunk = compiled(carries, jnp.int32(next_block))
@@ -970,9 +1022,7 @@ class _progress:
         episodes = np.asarray(carries.train_episodes)
         solved = int(np.asarray(carries.solved).sum())
         diverged = int(np.asarray(carries.diverged).sum())
-        latest: dict[int, dict] = {}
-        for row in history.rows[-len(trainer.seeds) * trainer.iterations_per_block * 2 :]:
-            latest[row["seed"]] = row
+        latest = history.latest(len(trainer.seeds) * trainer.iterations_per_block * 2)
         returns = [r["return_mean"] for r in latest.values()] or [float("nan")]
         maxima = [r["return_max"] for r in latest.values()] or [float("nan")]
         hits = sum(v is not None for v in history.first_hit.values())
