@@ -398,7 +398,7 @@ class History:
 
         chunk = {
             "seed": np.broadcast_to(np.asarray(seeds, np.int64)[None, :, None], full),
-            **{name: its[name] for name in ROW_COLUMNS[1:6]},
+            **{name: its[name] for name in ROW_COLUMNS if name in its},  # the iteration records
             "eval_return_mean": on_rows(out["eval_return"]),
             "confirm_return_mean": on_rows(out["confirm_return"]),
         }
