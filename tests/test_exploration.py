@@ -310,6 +310,21 @@ def test_reproduce_falls_back_to_paper_for_algorithms_without_the_preset(tmp_pat
     assert not (tmp_path / "x").exists()
 
 
+def test_reproduce_on_mountaincar_runs_the_paper_presets_beside_the_exploration_ones(tmp_path):
+    from evoac.reproduce import reproduce
+
+    reproduce(
+        "MountainCar-v0",
+        num_seeds=1,
+        out=tmp_path / "r",
+        algorithms=("a2c", "es"),
+        max_episodes=50,
+        progress=False,
+    )
+    rows = [line.split(",")[:2] for line in (tmp_path / "r" / "table.csv").read_text().splitlines()]
+    assert rows[1:] == [["a2c", "paper"], ["es", "paper"], ["es", "mountaincar"]]
+
+
 def test_archive_and_statistics_are_checkpointed_and_resume_exactly(tmp_path):
     import _thread
     import threading

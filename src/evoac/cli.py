@@ -216,8 +216,12 @@ def reproduce(
     seeds: Annotated[int, typer.Option(help="seeds per algorithm")] = 100,
     out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/reproduce"),
     preset: Annotated[
-        str, typer.Option(help="preset of every algorithm: paper or tuned")
-    ] = "paper",
+        str | None,
+        typer.Option(
+            help="preset(s) of every algorithm, comma-separated: paper, tuned, mountaincar "
+            "[paper; on MountainCar-v0 paper,mountaincar]"
+        ),
+    ] = None,
     algos: Annotated[
         str, typer.Option(help="comma-separated algorithms")
     ] = "a2c,es,es-best,vanilla-ea2c,ea2c",

@@ -48,8 +48,9 @@ DEFINITIONS = (
     "First hit: cumulative training episodes at the end of the iteration in which a training "
     "episode first returned at least the threshold (the paper's measure). Solved: cumulative "
     "training episodes when the current policy's evaluation on 100 episodes first averaged at "
-    "least the solve score. Training episodes are every episode an algorithm ran to decide an "
-    "update, ES population evaluations and E-A2C member training included; evaluation "
+    "least the solve score (on MountainCar-v0 confirmed by 500 fresh episodes). Training "
+    "episodes are every episode an algorithm ran to decide an update, ES population "
+    "evaluations and E-A2C member training included; evaluation "
     "episodes are not charged. Means, medians, IQMs and 95% percentile-bootstrap CIs are over "
     "the seeds that reached the criterion; the rate says how many did. Paper figures are "
     "means over 100 runs on CartPole (a dash: the paper gives none)."
@@ -204,11 +205,16 @@ def report(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Path]:
     return paths
 
 
+DEFAULT_PRESETS = {"MountainCar-v0": "paper,mountaincar"}
+"""What `reproduce` runs without `preset`, per environment (else `paper`): on MountainCar the
+paper's settings, which fail as the paper says, beside the exploration presets."""
+
+
 def reproduce(
     env_id: str = "CartPole-v0",
     num_seeds: int = 100,
     out: str | Path = "runs/reproduce",
-    preset: str = "paper",
+    preset: str | None = None,
     algorithms: Sequence[str] = PAPER_ALGORITHMS,
     max_episodes: int | None = None,
     early_stop: bool = False,
@@ -217,7 +223,9 @@ def reproduce(
 ) -> dict[str, Path]:
     """Train every algorithm with `preset` on `env_id`, then `report` into `out`.
 
-    Each run lands in `out/runs/ALGO-PRESET`. An algorithm without `preset` runs its `paper`
+    `preset` may list several, comma-separated (default: `DEFAULT_PRESETS` of the env, else
+    `paper`); each algorithm runs each listed preset it has. Each run lands in
+    `out/runs/ALGO-PRESET`. An algorithm with none of the listed presets runs its `paper`
     preset (so `--preset mountaincar` puts the exploration presets beside the paper's
     baselines; the table's preset column says which ran); a preset no algorithm has is an
     error. `early_stop` is off by default so that every seed's learning curve covers the
@@ -229,35 +237,41 @@ def reproduce(
     from evoac.runner import RunConfig, make_progress, prepare_out_dir, train
 
     get_env_spec(env_id)
+    preset = preset or DEFAULT_PRESETS.get(env_id, "paper")
+    wanted = [name.strip() for name in preset.split(",") if name.strip()]
     entries = [get_entry(a) for a in algorithms]
-    if not any(preset in entry.presets for entry in entries):
-        known = sorted({name for entry in entries for name in entry.presets})
-        raise EvoacError(
-            f"preset {preset!r} is not defined for any of {', '.join(algorithms)}; "
-            f"presets: {', '.join(known)}"
-        )
-    presets = {e.name: preset if preset in e.presets else "paper" for e in entries}
+    known = sorted({name for entry in entries for name in entry.presets})
+    for name in wanted or [preset]:
+        if not any(name in entry.presets for entry in entries):
+            raise EvoacError(
+                f"preset {name!r} is not defined for any of {', '.join(algorithms)}; "
+                f"presets: {', '.join(known)}"
+            )
+    jobs = []  # (entry, preset name)
+    for entry in entries:
+        own = [name for name in wanted if name in entry.presets] or ["paper"]
+        jobs += [(entry, name) for name in own]
     out = prepare_out_dir(Path(out))
     runs_dir = prepare_out_dir(out / "runs")
     run_dirs = []
     bar = make_progress() if progress else None
     if bar is not None:
         bar.start()
-        overall = bar.add_task(f"reproduce {env_id}", total=len(entries), stats=f"{preset} preset")
+        overall = bar.add_task(f"reproduce {env_id}", total=len(jobs), stats=f"preset {preset}")
     try:
-        for entry in entries:
+        for entry, name in jobs:
             run = RunConfig(
                 algo=entry.name,
                 env_id=env_id,
-                preset=presets[entry.name],
+                preset=name,
                 num_seeds=num_seeds,
                 max_episodes=max_episodes or entry.default_max_episodes,
                 early_stop=early_stop,
             )
-            run_dir = runs_dir / f"{entry.name}-{presets[entry.name]}"
+            run_dir = runs_dir / f"{entry.name}-{name}"
             train(
                 run,
-                build_config(entry.name, presets[entry.name]),
+                build_config(entry.name, name),
                 out=run_dir,
                 progress=bar or False,
                 overwrite=overwrite,
