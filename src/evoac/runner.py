@@ -2,10 +2,12 @@
 
 Structure of the compiled chunk (compiled once per run, reused for every chunk):
 
-    scan over eval blocks                       (unbatched: one block index for all seeds)
-      vmap over seeds
-        scan over `iterations_per_block` iterations of `algorithm.step`
-        evaluate the current policy on `eval_episodes` episodes
+    shard_map over devices                      (the seeds split evenly; see `split_devices`)
+      scan over eval blocks                     (unbatched: one block index for all seeds)
+        vmap over seeds
+          scan over `iterations_per_block` iterations of `algorithm.step`
+          evaluate the current policy on `eval_episodes` episodes (and confirm a pass on
+          `confirm_episodes` fresh ones, where asked)
 
 A block holds `ceil(eval_every / episodes_per_iteration)` iterations, so evaluation happens
 every `eval_every` training episodes or at the next iteration boundary after it. Iteration
