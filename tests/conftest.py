@@ -1,6 +1,9 @@
 """Shared fixtures: small, cheap, and real (gymnax envs, JAX keys)."""
 
+import _thread
 import os
+import threading
+import time
 
 # Two CPU devices on any machine, so that the runner's split of seeds over devices is tested
 # (set before evoac starts JAX's CPU backend).
@@ -21,3 +24,25 @@ def cartpole():
 @pytest.fixture
 def key():
     return jax.random.PRNGKey(0)
+
+
+@pytest.fixture
+def ctrl_c_after_first_checkpoint():
+    """`interrupt(train_call, out)`: run `train_call()` and press Ctrl-C (a real
+    KeyboardInterrupt in the main thread) as soon as `out` holds its first checkpoint."""
+    from evoac.runner import CHECKPOINT_FILE
+
+    def interrupt(train_call, out):
+        def watch():
+            while not (out / CHECKPOINT_FILE).exists():
+                time.sleep(0.002)
+            _thread.interrupt_main()
+
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        with pytest.raises(KeyboardInterrupt):
+            train_call()
+            time.sleep(60)  # only reached if the run finished first; the caller's checks fail
+        watcher.join()
+
+    return interrupt

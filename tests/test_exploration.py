@@ -325,12 +325,10 @@ def test_reproduce_on_mountaincar_runs_the_paper_presets_beside_the_exploration_
     assert rows[1:] == [["a2c", "paper"], ["es", "paper"], ["es", "mountaincar"]]
 
 
-def test_archive_and_statistics_are_checkpointed_and_resume_exactly(tmp_path):
-    import _thread
-    import threading
-    import time
-
-    from evoac.runner import CHECKPOINT_FILE, resume
+def test_archive_and_statistics_are_checkpointed_and_resume_exactly(
+    tmp_path, ctrl_c_after_first_checkpoint
+):
+    from evoac.runner import resume
 
     run = RunConfig(
         algo="es",
@@ -345,18 +343,7 @@ def test_archive_and_statistics_are_checkpointed_and_resume_exactly(tmp_path):
     config = small(ESConfig, obs_norm=True, novelty_weight=0.2)
     ref = train(run, config, out=tmp_path / "ref", progress=False)
     out = tmp_path / "run"
-
-    def interrupt_after_first_checkpoint():
-        while not (out / CHECKPOINT_FILE).exists():
-            time.sleep(0.002)
-        _thread.interrupt_main()
-
-    watcher = threading.Thread(target=interrupt_after_first_checkpoint, daemon=True)
-    watcher.start()
-    with pytest.raises(KeyboardInterrupt):
-        train(run, config, out=out, progress=False)
-        time.sleep(60)  # only reached if the run finished first; the check below fails then
-    watcher.join()
+    ctrl_c_after_first_checkpoint(lambda: train(run, config, out=out, progress=False), out)
     assert not (out / "summary.json").exists()
     assert resume(out, progress=False)["per_seed"] == ref["per_seed"]
     saved = [(d / "policy_params.msgpack").read_bytes() for d in (out, tmp_path / "ref")]

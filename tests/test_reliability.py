@@ -6,14 +6,12 @@ runs `evoac train` in subprocesses and stops them with SIGKILL.
 
 from __future__ import annotations
 
-import _thread
 import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -181,23 +179,14 @@ def small_run(algo: str, seeds: int = 2, blocks: int = 4) -> tuple[RunConfig, ob
 
 
 @pytest.mark.parametrize("algo", list(ALGORITHMS))
-def test_ctrl_c_then_resume_is_exact_for_every_algorithm(tmp_path, algo):
+def test_ctrl_c_then_resume_is_exact_for_every_algorithm(
+    tmp_path, algo, ctrl_c_after_first_checkpoint
+):
     run, config = small_run(algo)
     ref = train(run, config, out=tmp_path / "ref", progress=False)
 
     out = tmp_path / "run"
-
-    def interrupt_after_first_checkpoint():
-        while not (out / CHECKPOINT_FILE).exists():
-            time.sleep(0.002)
-        _thread.interrupt_main()  # a real KeyboardInterrupt, wherever the main thread is
-
-    watcher = threading.Thread(target=interrupt_after_first_checkpoint, daemon=True)
-    watcher.start()
-    with pytest.raises(KeyboardInterrupt):
-        train(run, config, out=out, progress=False)
-        time.sleep(60)  # only reached if the run finished first; the check below fails then
-    watcher.join()
+    ctrl_c_after_first_checkpoint(lambda: train(run, config, out=out, progress=False), out)
     assert not (out / "summary.json").exists()
     assert inspect_run(out).next_block < inspect_run(out).total_blocks
 
