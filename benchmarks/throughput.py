@@ -13,7 +13,9 @@ runner's accounting: masked steps after an episode's end and evaluation episodes
   algorithm's batch shape (seeds x episodes run side by side), every lane calling the policy and
   `env.step_env` for the whole horizon with no masking and no reset, every step counted: the
   raw cost of a policy-and-environment step at that batch width, with the seeds split over the
-  CPU devices as the runner splits them (`evoac.runner.split_devices`).
+  CPU devices as the runner splits them (`evoac.runner.split_devices`). Each device runs its
+  seeds both side by side and in the runner's groups (`evoac.runner.seed_group_size`); the
+  ceiling is the faster of the two.
 - **train-only**: `evoac.runner.train` of the algorithm's paper preset and default budget with
   `early_stop` off and a single one-episode evaluation at the end: the same kind of work as
   Stable-Baselines3's `learn`, which does not evaluate.
@@ -92,12 +94,12 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     from evoac import networks
     from evoac.envs import make_env
     from evoac.registry import build_config, get_entry
-    from evoac.runner import split_devices
+    from evoac.runner import seed_group_size, split_devices
 
     env, env_params, spec = make_env("CartPole-v0")
     config = build_config(algo, "paper")
     algorithm = get_entry(algo).build(config, env, env_params, spec.horizon)
-    lanes = parallel_episodes(algo, config)
+    lanes = algorithm.parallel_episodes
     # ES candidates act greedily (option greedy_actions); A2C learners sample their actions.
     greedy = algo in ("es", "es-best", "vanilla-ea2c") and bool(
         getattr(config, "greedy_actions", True)
@@ -123,32 +125,41 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(0), seeds * lanes).reshape(seeds, lanes, 2)
     params = jax.vmap(jax.vmap(lambda k: networks.init_params(actor, k, obs_dim)))(keys)
     rollouts = jax.vmap(jax.vmap(lane))
-    # Seeds split over the CPU devices exactly as the runner splits them, so that the ceiling
-    # uses as many cores as training does.
     devices = split_devices(seeds)
-    if devices > 1:
-        mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))
-        rollouts = jax.shard_map(
-            rollouts, mesh=mesh, in_specs=P("seeds"), out_specs=P("seeds"), check_vma=False
-        )
-        params, keys = jax.device_put((params, keys), NamedSharding(mesh, P("seeds")))
-    fn = jax.jit(rollouts)
-    start = time.perf_counter()
-    compiled = fn.lower(params, keys).compile()
-    compile_s = time.perf_counter() - start
-    jax.block_until_ready(compiled(params, keys))
-    best = float("inf")
-    for _ in range(repeats):
+    group = seed_group_size(seeds // devices, lanes)
+
+    def grouped(params, keys):  # a device's seeds in groups, one after the other, as training
+        local = keys.shape[0]
+        split = lambda x: x.reshape(local // group, group, *x.shape[1:])  # noqa: E731
+        out = jax.lax.map(lambda a: rollouts(*a), jax.tree.map(split, (params, keys)))
+        return out.reshape(local, *out.shape[2:])
+
+    best_s, compile_s = float("inf"), 0.0
+    # The faster of all a device's seeds side by side and the runner's groups of seeds, each
+    # with the seeds split over the CPU devices exactly as the runner splits them.
+    for shape in {rollouts, grouped if group < seeds // devices else rollouts}:
+        fn, args = shape, (params, keys)
+        if devices > 1:
+            mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))
+            fn = jax.shard_map(
+                fn, mesh=mesh, in_specs=P("seeds"), out_specs=P("seeds"), check_vma=False
+            )
+            args = jax.device_put(args, NamedSharding(mesh, P("seeds")))
         start = time.perf_counter()
-        jax.block_until_ready(compiled(params, keys))
-        best = min(best, time.perf_counter() - start)
+        compiled = jax.jit(fn).lower(*args).compile()
+        compile_s = max(compile_s, time.perf_counter() - start)
+        jax.block_until_ready(compiled(*args))
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jax.block_until_ready(compiled(*args))
+            best_s = min(best_s, time.perf_counter() - start)
     steps = seeds * lanes * horizon
     return {
         "lanes": seeds * lanes,
         "devices": devices,
         "steps": steps,
-        "best_s": best,
-        "steps_per_s": steps / best,
+        "best_s": best_s,
+        "steps_per_s": steps / best_s,
         "compile_s": compile_s,
         "rss_mb": _rss_mb(),
     }
@@ -262,15 +273,6 @@ def worker_numpy(episodes: int) -> dict:
         "steps_per_s": steps / seconds,
         "rss_mb": _rss_mb(),
     }
-
-
-def parallel_episodes(algo: str, config) -> int:
-    """Episodes one seed runs side by side: the batch shape of its rollouts."""
-    if algo == "a2c":
-        return config.episodes_per_update
-    if algo == "ea2c":
-        return config.population_size * config.episodes_per_update
-    return config.population_size  # es, es-best; vanilla-ea2c's ES generation dominates
 
 
 WORKERS = {

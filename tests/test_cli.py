@@ -36,6 +36,11 @@ BAD_INPUTS = {
     "zero-max-episodes": (["a2c", "--max-episodes", "0"], ["max_episodes=0", ">= 1"]),
     "seeds-not-int": (["a2c", "--seeds", "x"], ["--seeds", "integer"]),
     "gamma-not-float": (["a2c", "--set", "gamma=abc"], ["'abc'", "float"]),
+    "seed-group-not-dividing": (
+        ["a2c", "--seeds", "4", "--seed-group", "3"],
+        ["seed_group=3", "the 2 seeds of a device"],
+    ),
+    "negative-seed-group": (["a2c", "--seed-group", "-1"], ["seed_group=-1", ">= 0"]),
 }
 
 # bad inputs that also run as a process of their own (argument parser, EvoacError, file system)

@@ -13,7 +13,15 @@ from flax import serialization
 
 from evoac.envs import EvoacError
 from evoac.registry import build_config
-from evoac.runner import CURVE_COLUMNS, History, RunConfig, Trainer, split_devices, train
+from evoac.runner import (
+    CURVE_COLUMNS,
+    History,
+    RunConfig,
+    Trainer,
+    seed_group_size,
+    split_devices,
+    train,
+)
 
 TIMING_KEYS = {"wall_time_s", "compile_time_s", "steps_per_s"}
 
@@ -166,6 +174,29 @@ def test_one_device_gives_the_results_of_two(a2c_batch, tmp_path):
     assert one[1] == rows
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), one[2], params
+    )
+
+
+def test_seed_groups_hold_about_64_parallel_episodes():
+    # (seeds per device, parallel episodes per seed) -> seeds side by side
+    assert seed_group_size(50, 1) == 50  # a2c: all of them
+    assert seed_group_size(50, 50) == 1  # es, ea2c: one seed at a time
+    assert seed_group_size(50, 2) == 25  # the largest divisor of 50 up to 32
+    assert seed_group_size(7, 10) == 1
+    assert seed_group_size(50, 50, requested=10) == 10
+    with pytest.raises(EvoacError, match="seed_group=3 does not divide the 50 seeds"):
+        seed_group_size(50, 1, requested=3)
+
+
+def test_seeds_in_groups_give_the_results_of_all_side_by_side(a2c_batch, tmp_path):
+    """4 seeds a device, stepped one at a time, give the results of all 4 side by side."""
+    summary, rows, params = a2c_batch
+    grouped = run(tmp_path, A2C_OVERRIDES, **A2C_RUN, seed_group=1)
+    assert (summary["seed_group"], grouped[0]["seed_group"]) == (4, 1)
+    assert grouped[0]["per_seed"] == summary["per_seed"]
+    assert grouped[1] == rows
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), grouped[2], params
     )
 
 

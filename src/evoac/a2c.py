@@ -94,6 +94,7 @@ class A2C:
         self.actor_opt = self._optimizer(config.actor_lr)
         self.critic_opt = self._optimizer(config.critic_lr)
         self.episodes_per_iteration = config.episodes_per_update
+        self.parallel_episodes = config.episodes_per_update  # side by side in a rollout
 
     def _optimizer(self, lr: float) -> optax.GradientTransformation:
         if self.config.max_grad_norm > 0:

@@ -85,6 +85,10 @@ def train(
         int,
         typer.Option(help="devices the seeds are split over (0: the most that divide the seeds)"),
     ] = 0,
+    seed_group: Annotated[
+        int,
+        typer.Option(help="seeds a device steps side by side, group after group (0: auto)"),
+    ] = 0,
     resume: Annotated[
         Path | None,
         typer.Option(
@@ -130,6 +134,7 @@ def train(
         chunk_blocks=chunk_blocks,
         confirm_episodes=confirm_episodes,
         devices=devices,
+        seed_group=seed_group,
     )
     if out is None:
         out = Path("runs") / f"{algo}-{env}-{datetime.now():%Y%m%d-%H%M%S}"

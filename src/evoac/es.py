@@ -431,6 +431,7 @@ class ES:
             strategy_lr=config.strategy_lr,
         )
         self.episodes_per_iteration = config.population_size
+        self.parallel_episodes = config.population_size  # side by side in a rollout
 
     @property
     def explores(self) -> bool:

@@ -101,6 +101,7 @@ class VanillaEA2C:
         self.episodes_per_iteration = (
             self.es.episodes_per_iteration + self.a2c.episodes_per_iteration
         )
+        self.parallel_episodes = self.es.parallel_episodes  # the ES generation's, the wider
 
     def init(self, key: jax.Array) -> VanillaEA2CState:
         learner_key, strategy_key = jax.random.split(key)
@@ -268,6 +269,8 @@ class EvolutionaryA2C:
         self.episodes_per_iteration = config.population_size * (
             config.a2c_episodes + self.selection_episodes
         )
+        # Every member's A2C episodes run side by side.
+        self.parallel_episodes = config.population_size * config.episodes_per_update
 
     def init(self, key: jax.Array) -> EA2CState:
         parent_key, strategy_key, spawn_key = jax.random.split(key, 3)

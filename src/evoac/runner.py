@@ -4,10 +4,11 @@ Structure of the compiled chunk (compiled once per run, reused for every chunk):
 
     shard_map over devices                      (the seeds split evenly; see `split_devices`)
       scan over eval blocks                     (unbatched: one block index for all seeds)
-        vmap over seeds
-          scan over `iterations_per_block` iterations of `algorithm.step`
-          evaluate the current policy on `eval_episodes` episodes (and confirm a pass on
-          `confirm_episodes` fresh ones, where asked)
+        map over a device's groups of seeds     (one after the other; see `seed_group_size`)
+          vmap over the seeds of a group
+            scan over `iterations_per_block` iterations of `algorithm.step`
+            evaluate the current policy on `eval_episodes` episodes (and confirm a pass on
+            `confirm_episodes` fresh ones, where asked)
 
 A block holds `ceil(eval_every / episodes_per_iteration)` iterations, so evaluation happens
 every `eval_every` training episodes or at the next iteration boundary after it. Iteration
@@ -71,6 +72,12 @@ class RunConfig:
     devices: int = option(
         0, "devices the seeds are split over (0: the most, up to all, that divide the seeds)", low=0
     )
+    seed_group: int = option(
+        0,
+        "seeds a device steps side by side, group after group (0: up to 64 parallel "
+        "episodes, see `seed_group_size`)",
+        low=0,
+    )
 
 
 MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
@@ -115,6 +122,33 @@ def split_devices(num_seeds: int, requested: int = 0) -> int:
             )
         return requested
     return max(d for d in range(1, min(available, num_seeds) + 1) if num_seeds % d == 0)
+
+
+GROUP_EPISODES = 64
+"""Parallel episodes a device steps side by side, by default (see `seed_group_size`)."""
+
+
+def seed_group_size(seeds_per_device: int, parallel_episodes: int, requested: int = 0) -> int:
+    """How many of a device's seeds run side by side; the groups run one after the other.
+
+    Wide batches are slow on a CPU: an A2C update over 2,500 learners' padded episodes streams
+    tensors of 64 MB (many times the cache) through every layer, and a rollout steps until the
+    longest of all its episodes has ended. A small group keeps its tensors in cache and stops
+    at its own longest episode: at 100 seeds (50 per device), ea2c trains 1.7x as fast one
+    seed (50 learners) at a time as with all 50 seeds side by side, es and vanilla-ea2c 1.2x;
+    a2c, one episode per seed, is fastest with all its seeds together. `requested` 0 takes the
+    largest divisor of the device's seeds with at most `GROUP_EPISODES` parallel episodes (at
+    least one seed). Results depend on the grouping only through floating-point rounding.
+    """
+    if requested:
+        if seeds_per_device % requested:
+            raise EvoacError(
+                f"seed_group={requested} does not divide the {seeds_per_device} seeds of a "
+                f"device; use a divisor or 0"
+            )
+        return requested
+    target = max(1, GROUP_EPISODES // max(1, parallel_episodes))
+    return max(g for g in range(1, min(target, seeds_per_device) + 1) if seeds_per_device % g == 0)
 
 
 def _all_finite(tree: Any) -> jax.Array:
@@ -185,6 +219,9 @@ class Trainer:
         self.seeds = list(range(run.seed, run.seed + run.num_seeds))
         self.num_devices = split_devices(run.num_seeds, run.devices)
         self.mesh = Mesh(np.array(jax.devices()[: self.num_devices]), ("seeds",))
+        self.seed_group = seed_group_size(
+            run.num_seeds // self.num_devices, self.algorithm.parallel_episodes, run.seed_group
+        )
         chunk = self._chunk
         if self.num_devices > 1:
             # Each device runs the whole chunk on its own seeds: no communication, and a
@@ -294,17 +331,30 @@ class Trainer:
         out = {"iterations": records, "eval_return": eval_return, "evaluated": evaluated}
         return carry, out | {"confirm_return": confirm_return}
 
+    def _group_block(self, carries: SeedCarry, block: jax.Array) -> tuple[SeedCarry, dict]:
+        """`_block` of a group of seeds side by side (vmapped), skipped if none is training."""
+        run_block = lambda c: jax.vmap(self._block, in_axes=(0, None))(c, block)  # noqa: E731
+        out_shape = jax.eval_shape(run_block, carries)[1]
+        skip_block = lambda c: (  # noqa: E731
+            c,
+            jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape),
+        )
+        any_training = jnp.any(jax.vmap(self._training)(carries)) & (block < self.total_blocks)
+        return jax.lax.cond(any_training, run_block, skip_block, carries)
+
     def _chunk(self, carries: SeedCarry, first_block: jax.Array) -> tuple[SeedCarry, dict]:
+        size = self.seed_group
+
         def body(carries, offset):
             block = first_block + offset
-            any_training = jnp.any(jax.vmap(self._training)(carries)) & (block < self.total_blocks)
-            run_block = lambda c: jax.vmap(self._block, in_axes=(0, None))(c, block)  # noqa: E731
-            out_shape = jax.eval_shape(run_block, carries)[1]
-            skip_block = lambda c: (  # noqa: E731
-                c,
-                jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape),
-            )
-            return jax.lax.cond(any_training, run_block, skip_block, carries)
+            local = jax.tree.leaves(carries)[0].shape[0]  # this device's seeds
+            if size >= local:
+                return self._group_block(carries, block)
+            # Groups of `size` seeds, one after the other (see `seed_group_size`).
+            grouped = jax.tree.map(lambda x: x.reshape(local // size, size, *x.shape[1:]), carries)
+            grouped, out = jax.lax.map(lambda g: self._group_block(g, block), grouped)
+            ungroup = lambda x: x.reshape(local, *x.shape[2:])  # noqa: E731
+            return jax.tree.map(ungroup, grouped), jax.tree.map(ungroup, out)
 
         return jax.lax.scan(body, carries, jnp.arange(self.chunk_blocks))
 
@@ -575,6 +625,7 @@ def build_summary(
         "compile_time_s": compile_s,
         "confirm_episodes": trainer.confirm_episodes,
         "devices": trainer.num_devices,
+        "seed_group": trainer.seed_group,
         "train_steps_total": steps_total,
         "eval_episodes_total": int(sum(p["eval_episodes"] for p in per_seed)),
         "steps_per_s": steps_total / train_wall,
