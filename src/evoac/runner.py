@@ -7,6 +7,8 @@ Structure of the compiled chunk (compiled once per run, reused for every chunk):
         map over a device's groups of seeds     (one after the other; see `seed_group_size`)
           vmap over the seeds of a group
             scan over `iterations_per_block` iterations of `algorithm.step`
+        map over (wider) groups of seeds
+          vmap over the seeds of a group
             evaluate the current policy on `eval_episodes` episodes (and confirm a pass on
             `confirm_episodes` fresh ones, where asked)
 
@@ -125,10 +127,16 @@ def split_devices(num_seeds: int, requested: int = 0) -> int:
 
 
 GROUP_EPISODES = 64
-"""Parallel episodes a device steps side by side, by default (see `seed_group_size`)."""
+"""Parallel training episodes a device steps side by side, by default (see `seed_group_size`)."""
+EVAL_GROUP_EPISODES = 500
+"""The same for evaluation episodes: rollouts alone, which run best about this wide (es-best at
+100 seeds with the default evaluation: 11.0 s steady with groups of 5 seeds' 100 episodes, 11.3 s
+with all 50 of a device's seeds together, 13.9 s one seed at a time)."""
 
 
-def seed_group_size(seeds_per_device: int, parallel_episodes: int, requested: int = 0) -> int:
+def seed_group_size(
+    seeds_per_device: int, parallel_episodes: int, requested: int = 0, target: int = GROUP_EPISODES
+) -> int:
     """How many of a device's seeds run side by side; the groups run one after the other.
 
     Wide batches are slow on a CPU: an A2C update over 2,500 learners' padded episodes streams
@@ -137,8 +145,9 @@ def seed_group_size(seeds_per_device: int, parallel_episodes: int, requested: in
     at its own longest episode: at 100 seeds (50 per device), ea2c trains 1.7x as fast one
     seed (50 learners) at a time as with all 50 seeds side by side, es and vanilla-ea2c 1.2x;
     a2c, one episode per seed, is fastest with all its seeds together. `requested` 0 takes the
-    largest divisor of the device's seeds with at most `GROUP_EPISODES` parallel episodes (at
-    least one seed). Results depend on the grouping only through floating-point rounding.
+    largest divisor of the device's seeds with at most `target` parallel episodes (at least one
+    seed). Training and evaluation are grouped apart (`seed_group`, `eval_group` of a
+    `Trainer`). Results depend on the grouping only through floating-point rounding.
     """
     if requested:
         if seeds_per_device % requested:
@@ -147,8 +156,8 @@ def seed_group_size(seeds_per_device: int, parallel_episodes: int, requested: in
                 f"device; use a divisor or 0"
             )
         return requested
-    target = max(1, GROUP_EPISODES // max(1, parallel_episodes))
-    return max(g for g in range(1, min(target, seeds_per_device) + 1) if seeds_per_device % g == 0)
+    most = max(1, target // max(1, parallel_episodes))
+    return max(g for g in range(1, min(most, seeds_per_device) + 1) if seeds_per_device % g == 0)
 
 
 def _all_finite(tree: Any) -> jax.Array:
@@ -219,8 +228,12 @@ class Trainer:
         self.seeds = list(range(run.seed, run.seed + run.num_seeds))
         self.num_devices = split_devices(run.num_seeds, run.devices)
         self.mesh = Mesh(np.array(jax.devices()[: self.num_devices]), ("seeds",))
+        local_seeds = run.num_seeds // self.num_devices
         self.seed_group = seed_group_size(
-            run.num_seeds // self.num_devices, self.algorithm.parallel_episodes, run.seed_group
+            local_seeds, self.algorithm.parallel_episodes, run.seed_group
+        )
+        self.eval_group = seed_group_size(
+            local_seeds, run.eval_episodes, target=EVAL_GROUP_EPISODES
         )
         chunk = self._chunk
         if self.num_devices > 1:
@@ -303,14 +316,18 @@ class Trainer:
         )  # fmt: skip
         return returns.mean()
 
-    def _block(self, carry: SeedCarry, block: jax.Array) -> tuple[SeedCarry, dict]:
+    def _train_block(self, carry: SeedCarry) -> tuple[SeedCarry, dict]:
+        """The block's training iterations; `evaluated` marks the seeds its evaluation scores."""
         was_training = self._training(carry)
         carry, records = jax.lax.scan(self._iteration, carry, None, self.iterations_per_block)
+        return carry, {"iterations": records, "evaluated": was_training & ~carry.diverged}
+
+    def _eval_block(self, carry: SeedCarry, evaluated: jax.Array, block: jax.Array) -> tuple:
+        """Evaluate the policy after a block (and confirm a pass, where asked)."""
         eval_return = self.evaluate(
             self.algorithm.policy_params(carry.algo_state),
             jax.random.fold_in(carry.eval_key, block),
         )
-        evaluated = was_training & ~carry.diverged
         eval_return = jnp.where(evaluated, eval_return, jnp.nan)
         passed = evaluated & (eval_return >= self.spec.solve_score)
         eval_episodes = evaluated * self.run.eval_episodes
@@ -328,33 +345,44 @@ class Trainer:
         carry = carry.replace(
             eval_episodes=carry.eval_episodes + eval_episodes, solved=carry.solved | passed
         )
-        out = {"iterations": records, "eval_return": eval_return, "evaluated": evaluated}
-        return carry, out | {"confirm_return": confirm_return}
+        return carry, {"eval_return": eval_return, "confirm_return": confirm_return}
 
-    def _group_block(self, carries: SeedCarry, block: jax.Array) -> tuple[SeedCarry, dict]:
-        """`_block` of a group of seeds side by side (vmapped), skipped if none is training."""
-        run_block = lambda c: jax.vmap(self._block, in_axes=(0, None))(c, block)  # noqa: E731
-        out_shape = jax.eval_shape(run_block, carries)[1]
-        skip_block = lambda c: (  # noqa: E731
-            c,
-            jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape),
-        )
-        any_training = jnp.any(jax.vmap(self._training)(carries)) & (block < self.total_blocks)
-        return jax.lax.cond(any_training, run_block, skip_block, carries)
+    def _in_groups(
+        self, fn: Any, size: int, carries: SeedCarry, active: jax.Array, *args: Any
+    ) -> tuple[SeedCarry, dict]:
+        """`fn(carries, *args)` on groups of `size` seeds, one group after the other.
+
+        A group with no `active` seed is skipped: its carries pass through, its outputs are
+        zeros (`evaluated` False, which the host reads as no row).
+        """
+
+        def group(carries, active, *args):
+            out_shape = jax.eval_shape(fn, carries, *args)[1]
+
+            def skip(carries, *_):
+                return carries, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
+
+            return jax.lax.cond(jnp.any(active), fn, skip, carries, *args)
+
+        local = active.shape[0]  # this device's seeds
+        if size >= local:
+            return group(carries, active, *args)
+        split = lambda x: x.reshape(local // size, size, *x.shape[1:])  # noqa: E731
+        merge = lambda x: x.reshape(local, *x.shape[2:])  # noqa: E731
+        out = jax.lax.map(lambda a: group(*a), jax.tree.map(split, (carries, active, *args)))
+        return jax.tree.map(merge, out)
 
     def _chunk(self, carries: SeedCarry, first_block: jax.Array) -> tuple[SeedCarry, dict]:
-        size = self.seed_group
-
         def body(carries, offset):
             block = first_block + offset
-            local = jax.tree.leaves(carries)[0].shape[0]  # this device's seeds
-            if size >= local:
-                return self._group_block(carries, block)
-            # Groups of `size` seeds, one after the other (see `seed_group_size`).
-            grouped = jax.tree.map(lambda x: x.reshape(local // size, size, *x.shape[1:]), carries)
-            grouped, out = jax.lax.map(lambda g: self._group_block(g, block), grouped)
-            ungroup = lambda x: x.reshape(local, *x.shape[2:])  # noqa: E731
-            return jax.tree.map(ungroup, grouped), jax.tree.map(ungroup, out)
+            training = jax.vmap(self._training)(carries) & (block < self.total_blocks)
+            carries, trained = self._in_groups(
+                jax.vmap(self._train_block), self.seed_group, carries, training
+            )
+            evaluated = trained["evaluated"]
+            score = lambda c, e: jax.vmap(self._eval_block, in_axes=(0, 0, None))(c, e, block)  # noqa: E731
+            carries, scores = self._in_groups(score, self.eval_group, carries, evaluated, evaluated)
+            return carries, trained | scores
 
         return jax.lax.scan(body, carries, jnp.arange(self.chunk_blocks))
 
@@ -626,6 +654,7 @@ def build_summary(
         "confirm_episodes": trainer.confirm_episodes,
         "devices": trainer.num_devices,
         "seed_group": trainer.seed_group,
+        "eval_group": trainer.eval_group,
         "train_steps_total": steps_total,
         "eval_episodes_total": int(sum(p["eval_episodes"] for p in per_seed)),
         "steps_per_s": steps_total / train_wall,
