@@ -1,4 +1,5 @@
 import csv
+import json
 import subprocess
 import sys
 
@@ -45,6 +46,17 @@ def test_reproduce_writes_every_figure_and_the_comparisons(small_reproduction):
     # 10 pairs of algorithms, each on first hit and on solved.
     assert len(pairs) == 20
     assert {p["measure"] for p in pairs} == {"first_hit", "solved"}
+
+
+def test_reproduce_compiles_the_next_algorithm_while_one_trains(small_reproduction):
+    out, _ = small_reproduction
+    summaries = [
+        json.loads((out / "runs" / f"{algo}-paper" / "summary.json").read_text())
+        for algo in PAPER_ALGORITHMS
+    ]
+    assert summaries[0]["compiled_ahead_s"] == 0.0  # the first compiles in its own run
+    for summary in summaries[1:]:
+        assert summary["compile_time_s"] == 0.0 and summary["compiled_ahead_s"] > 0.0
 
 
 def test_plot_redraws_from_saved_results_only(small_reproduction, tmp_path):

@@ -10,6 +10,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
 
 from evoac.analysis import RunResults, mean_ci_band  # noqa: E402
 
@@ -63,8 +64,11 @@ def learning_curve(
     xs, xlabel = _x_axis(run, x)
     mean, lo, hi = mean_ci_band(smoothed)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
-    for row in smoothed[:max_seed_lines]:
-        ax.plot(xs, row, color="tab:blue", alpha=0.08, linewidth=0.7)
+    rows = smoothed[:max_seed_lines]
+    # One collection, not a line per seed: far faster to draw, and `loc="best"` below then
+    # places the legend against the mean and the band only.
+    segments = np.stack([np.broadcast_to(xs, rows.shape), rows], axis=-1)
+    ax.add_collection(LineCollection(segments, colors="tab:blue", alpha=0.08, linewidths=0.7))
     ax.fill_between(xs, lo, hi, color="tab:blue", alpha=0.3, label="95% CI of the mean")
     ax.plot(xs, mean, color="tab:blue", linewidth=2, label=f"mean over {returns.shape[0]} seeds")
     evals = run.curves.get("eval_return_mean")

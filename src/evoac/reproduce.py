@@ -231,10 +231,11 @@ def reproduce(
     error. `early_stop` is off by default so that every seed's learning curve covers the
     whole budget (first hit and solved do not depend on it).
     A run already in `out` with the same settings is reused (finished) or resumed (killed);
-    `overwrite` retrains it.
+    `overwrite` retrains it. While one algorithm trains, the next one's program compiles in a
+    background thread (`evoac.runner.compile_ahead`; its summary's `compiled_ahead_s`).
     """
     from evoac.registry import build_config
-    from evoac.runner import RunConfig, make_progress, prepare_out_dir, train
+    from evoac.runner import RunConfig, compile_ahead, make_progress, prepare_out_dir, train
 
     get_env_spec(env_id)
     preset = preset or DEFAULT_PRESETS.get(env_id, "paper")
@@ -258,20 +259,34 @@ def reproduce(
     if bar is not None:
         bar.start()
         overall = bar.add_task(f"reproduce {env_id}", total=len(jobs), stats=f"preset {preset}")
+
+    def job_run(entry: Any, name: str) -> tuple[RunConfig, Any, Path]:
+        run = RunConfig(
+            algo=entry.name,
+            env_id=env_id,
+            preset=name,
+            num_seeds=num_seeds,
+            max_episodes=max_episodes or entry.default_max_episodes,
+            early_stop=early_stop,
+        )
+        return run, build_config(entry.name, name), runs_dir / f"{entry.name}-{name}"
+
     try:
-        for entry, name in jobs:
-            run = RunConfig(
-                algo=entry.name,
-                env_id=env_id,
-                preset=name,
-                num_seeds=num_seeds,
-                max_episodes=max_episodes or entry.default_max_episodes,
-                early_stop=early_stop,
-            )
-            run_dir = runs_dir / f"{entry.name}-{name}"
+        ahead = None
+        for i, (entry, name) in enumerate(jobs):
+            run, config, run_dir = job_run(entry, name)
+            if ahead is not None:
+                ahead.join()  # compiled now, and not twice
+            ahead = None
+            if i + 1 < len(jobs):
+                # The next algorithm compiles (one core) while this one trains; a run that is
+                # already there may be finished and need no program.
+                next_run, next_config, next_dir = job_run(*jobs[i + 1])
+                if overwrite or not next_dir.exists():
+                    ahead = compile_ahead(next_run, next_config)
             train(
                 run,
-                build_config(entry.name, name),
+                config,
                 out=run_dir,
                 progress=bar or False,
                 overwrite=overwrite,

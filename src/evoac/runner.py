@@ -30,6 +30,7 @@ import json
 import math
 import os
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -85,6 +86,7 @@ class RunConfig:
 MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
 _COMPILED_CHUNKS: dict[tuple, Any] = {}  # (Trainer class, RunConfig, algo config) -> executable
 _COMPILED_CHUNKS_KEPT = 8
+_COMPILED_AHEAD_S: dict[tuple, float] = {}  # same keys: seconds `compile_ahead` spent
 
 
 class SeedCarry(struct.PyTreeNode):
@@ -228,6 +230,7 @@ class Trainer:
         self.seeds = list(range(run.seed, run.seed + run.num_seeds))
         self.num_devices = split_devices(run.num_seeds, run.devices)
         self.mesh = Mesh(np.array(jax.devices()[: self.num_devices]), ("seeds",))
+        self.compiled_ahead_s = 0.0  # see `compile`
         local_seeds = run.num_seeds // self.num_devices
         self.seed_group = seed_group_size(
             local_seeds, self.algorithm.parallel_episodes, run.seed_group
@@ -400,10 +403,13 @@ class Trainer:
 
         Trainers of the same class and settings build the same program, so a process compiles
         it once (a run and its resumption, repeated runs in a notebook or a test suite).
+        A program compiled ahead (`compile_ahead`) is reused too; `compiled_ahead_s` then says
+        how long that took, outside this run's wall time.
         """
         key = (type(self), self.run, self.algo_config)
         try:
             compiled = _COMPILED_CHUNKS.pop(key, None)
+            self.compiled_ahead_s = _COMPILED_AHEAD_S.pop(key, 0.0)
         except TypeError:  # a config with an unhashable field: no reuse
             key, compiled = None, None
         seconds = 0.0
@@ -416,6 +422,22 @@ class Trainer:
             while len(_COMPILED_CHUNKS) > _COMPILED_CHUNKS_KEPT:
                 _COMPILED_CHUNKS.pop(next(iter(_COMPILED_CHUNKS)))
         return compiled, seconds
+
+
+def compile_ahead(run: RunConfig, algo_config: Any) -> threading.Thread:
+    """Compile the program of a later run in a background thread (`reproduce` compiles the
+    next algorithm while the current one trains). Errors are left for the run itself to raise."""
+
+    def work() -> None:
+        with contextlib.suppress(Exception):
+            trainer = Trainer(run, algo_config)
+            start = time.perf_counter()
+            trainer.compile(trainer.initial_carries())
+            _COMPILED_AHEAD_S[(Trainer, trainer.run, algo_config)] = time.perf_counter() - start
+
+    thread = threading.Thread(target=work, name="evoac-compile-ahead", daemon=True)
+    thread.start()
+    return thread
 
 
 _INT_COLUMNS = ("seed", "iteration", "train_episodes", "train_steps")
@@ -651,6 +673,7 @@ def build_summary(
         },
         "wall_time_s": wall,
         "compile_time_s": compile_s,
+        "compiled_ahead_s": trainer.compiled_ahead_s,  # compiled before the run, not in its wall
         "confirm_episodes": trainer.confirm_episodes,
         "devices": trainer.num_devices,
         "seed_group": trainer.seed_group,
