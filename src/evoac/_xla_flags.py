@@ -32,9 +32,13 @@ def xla_cpu_flags() -> tuple[str, ...]:
       is most of a short run.
     - One CPU device per core: XLA runs one device's program on about one core, so the runner
       splits the seeds over the devices (`RunConfig.devices`) to use every core.
+    - No YNNPACK reduce fusions: over the two actions of a policy (log-softmax, entropy) they
+      are slower than XLA's own loops; without them A2C trains 11% faster at 100 seeds and
+      ea2c 14%, the others the same (benchmarks/README.md).
     """
     return (
         "--xla_cpu_use_fusion_emitters=false",
+        "--xla_cpu_experimental_ynn_fusion_type=-reduce",
         f"--xla_force_host_platform_device_count={cpu_device_count()}",
     )
 

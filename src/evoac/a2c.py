@@ -20,6 +20,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -61,22 +62,20 @@ def discounted_returns(
 ) -> jax.Array:
     """Discounted Monte-Carlo return of every step of one padded episode.
 
-    `G_t = r_t + gamma * G_{t+1}`, cut at `terminated`; at `truncated` the tail is
-    `gamma * bootstrap_values[t]` when given (V of the next observation), else zero.
-    Steps after the end carry zero rewards, so their returns are zero and ignored.
+    `G_t = r_t + gamma * G_{t+1}`, cut at the episode's end (`terminated` or `truncated`, at
+    its last step); at `truncated` the tail is `gamma * bootstrap_values[t]` when given (V of
+    the next observation), else zero. Steps after the end carry zero rewards, so their returns
+    are zero and ignored. As one episode has one end, `G = D @ r` with the upper-triangular
+    `D[t, k] = gamma**(k - t)` (the tail added to the last reward): one matrix product, where
+    a reverse scan would run `horizon` sequential steps (a seventh of an A2C update's time).
     """
-    ends = terminated | truncated
-    tails = jnp.zeros_like(rewards)
+    horizon = rewards.shape[-1]
     if bootstrap_values is not None:
         tails = jnp.where(truncated & ~terminated, bootstrap_values, 0.0)
-
-    def body(next_return, inputs):
-        reward, end, tail = inputs
-        g = reward + gamma * jnp.where(end, tail, next_return)
-        return g, g
-
-    _, returns = jax.lax.scan(body, jnp.float32(0.0), (rewards, ends, tails), reverse=True)
-    return returns
+        rewards = rewards + gamma * tails
+    offsets = np.arange(horizon)[None, :] - np.arange(horizon)[:, None]  # k - t
+    discounts = np.where(offsets >= 0, float(gamma) ** np.maximum(offsets, 0), 0.0)
+    return rewards @ jnp.asarray(discounts.T, dtype=rewards.dtype)
 
 
 class A2C:
