@@ -1,5 +1,8 @@
 """Environment ids, masked whole-episode rollouts, and gymnax / Gymnasium CartPole parity."""
 
+import subprocess
+import sys
+
 import gymnasium
 import jax
 import jax.numpy as jnp
@@ -179,3 +182,16 @@ def test_cartpole_episodes_match_gymnasium_step_by_step(cartpole):
                 break
         assert g_terminated, "random actions should drop the pole within 200 steps"
     assert compared > 400
+
+
+def test_seaborn_loads_only_when_used():
+    """gymnax's start-up import of seaborn (for Pong's rendering) is put off until first use."""
+    script = (
+        "import sys, evoac.envs\n"
+        "assert 'seaborn.relational' not in sys.modules\n"
+        "import seaborn\n"
+        "assert seaborn.color_palette()[0][0] > 0 and 'seaborn.relational' in sys.modules\n"
+        "import seaborn as again\n"
+        "assert type(again).__name__ == 'module' and again.color_palette is seaborn.color_palette\n"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True)

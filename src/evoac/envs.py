@@ -14,14 +14,43 @@ run faster (see benchmarks/README.md).
 from __future__ import annotations
 
 import functools
+import importlib
+import importlib.util
+import sys
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
-import gymnax
-import jax
-import jax.numpy as jnp
-from jax import custom_batching
+
+class _ImportOnFirstUse(types.ModuleType):
+    """Stands in for a module until an attribute of it is asked for, then imports it."""
+
+    def __getattr__(self, attribute: str) -> Any:
+        if sys.modules.get(self.__name__) is self:
+            del sys.modules[self.__name__]
+        module = importlib.import_module(self.__name__)
+        self.__dict__.update(module.__dict__)  # later look-ups through this name are plain
+        return getattr(module, attribute)
+
+
+def _import_lazily(name: str) -> None:
+    """Put off importing `name` until something uses it.
+
+    gymnax imports seaborn at start-up only to render Pong; loading it (and the scipy.stats
+    it pulls in) took 0.9 s of every evoac process's 2.7 s of imports. A stand-in takes its
+    place until first use; an `import seaborn` after that gets the real module.
+    """
+    if name not in sys.modules and importlib.util.find_spec(name) is not None:
+        sys.modules[name] = _ImportOnFirstUse(name)
+
+
+_import_lazily("seaborn")
+
+import gymnax  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from jax import custom_batching  # noqa: E402
 
 
 class EvoacError(ValueError):
