@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evoac import exploration, networks
 from evoac.a2c import A2C, A2CConfig, discounted_returns
 from evoac.envs import Trajectory
 
@@ -190,3 +191,26 @@ def test_config_is_frozen_and_has_paper_defaults():
     assert config.bootstrap_truncation is False
     with pytest.raises(dataclasses.FrozenInstanceError):
         config.gamma = 0.5  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    ("hidden", "activation", "obs_dim", "obs_norm"),
+    [((32,), "relu", 4, False), ((16, 16), "tanh", 6, True), ((64,), "relu", 2, True)],
+)
+def test_acting_forward_equals_the_network(hidden, activation, obs_dim, obs_norm):
+    """`networks.forward` (multiply-adds, used to evaluate) gives `apply`'s logits and actions."""
+    actor = networks.make_actor(hidden, 3, activation, obs_norm)
+    variables = networks.init_params(actor, jax.random.PRNGKey(1), obs_dim)
+    if obs_norm:
+        stats = {
+            "count": jnp.float32(10.0),
+            "mean": jnp.ones(obs_dim),
+            "var": jnp.full(obs_dim, 2.0),
+        }
+        variables = exploration.set_obs_stats(variables, stats)
+    obs = 3.0 * jax.random.normal(jax.random.PRNGKey(2), (64, obs_dim))
+    expected = actor.apply(variables, obs)
+    got = networks.forward(actor, variables, obs)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    greedy = networks.choose_action(got, jax.random.PRNGKey(0), greedy=True)
+    np.testing.assert_array_equal(greedy, np.argmax(expected, -1))

@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization, struct
+from jax.extend.core import jaxpr_as_fun
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -310,8 +311,8 @@ class Trainer:
         actor = self.algorithm.actor
         greedy = self.run.eval_greedy
 
-        def policy(obs, k):
-            return networks.act(actor, actor_params, obs, k, greedy=greedy)
+        def policy(obs, k):  # one policy, many episodes: multiply-adds (`networks.forward`)
+            return networks.choose_action(networks.forward(actor, actor_params, obs), k, greedy)
 
         returns, _ = episode_returns(
             self.env, self.env_params, policy, key, self.spec.horizon,
@@ -360,12 +361,19 @@ class Trainer:
         """
 
         def group(carries, active, *args):
-            out_shape = jax.eval_shape(fn, carries, *args)[1]
+            # Traced once (the algorithm's step is most of the compile time): the cond's
+            # branch replays the jaxpr, and the skip branch takes its output shapes.
+            traced, out_shape = jax.make_jaxpr(fn, return_shape=True)(carries, *args)
+            out_tree = jax.tree.structure(out_shape)
+
+            def run(*inputs):
+                leaves = jaxpr_as_fun(traced)(*jax.tree.leaves(inputs))
+                return jax.tree.unflatten(out_tree, leaves)
 
             def skip(carries, *_):
-                return carries, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
+                return carries, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape[1])
 
-            return jax.lax.cond(jnp.any(active), fn, skip, carries, *args)
+            return jax.lax.cond(jnp.any(active), run, skip, carries, *args)
 
         local = active.shape[0]  # this device's seeds
         if size >= local:
