@@ -87,6 +87,7 @@ class RunConfig:
 MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
 _COMPILED_CHUNKS: dict[tuple, Any] = {}  # (Trainer class, RunConfig, algo config) -> executable
 _COMPILED_CHUNKS_KEPT = 8
+_COMPILED_INITS: dict[tuple, Any] = {}  # same keys: the compiled `initial_carries`
 _COMPILED_AHEAD_S: dict[tuple, float] = {}  # same keys: seconds `compile_ahead` spent
 
 
@@ -399,8 +400,27 @@ class Trainer:
 
     # ---- host side -------------------------------------------------------------------------
     def initial_carries(self) -> SeedCarry:
-        carries = jax.jit(jax.vmap(self.init_carry))(jnp.asarray(self.seeds, dtype=jnp.uint32))
-        return self.place(carries)
+        """Every seed's carry, created on the device that trains it.
+
+        The compiled initialisation is kept like the chunk (see `compile`), and creating the
+        carries in place spares a device-to-device split of every leaf (one small compile per
+        leaf shape otherwise).
+        """
+        key = (type(self), self.run, self.algo_config)
+        try:
+            init = _COMPILED_INITS.get(key)
+        except TypeError:  # a config with an unhashable field: no reuse
+            key, init = None, None
+        if init is None:
+            sharding = NamedSharding(self.mesh, P("seeds"))
+            seeds = jax.ShapeDtypeStruct((len(self.seeds),), jnp.uint32)
+            init = jax.jit(jax.vmap(self.init_carry), out_shardings=sharding)
+            init = init.lower(seeds).compile()
+            if key is not None:
+                _COMPILED_INITS[key] = init
+                while len(_COMPILED_INITS) > _COMPILED_CHUNKS_KEPT:
+                    _COMPILED_INITS.pop(next(iter(_COMPILED_INITS)))
+        return init(jnp.asarray(self.seeds, dtype=jnp.uint32))
 
     def place(self, carries: SeedCarry) -> SeedCarry:
         """Put every seed's carry on the device that trains it."""
