@@ -485,7 +485,11 @@ def time_reproduce(log) -> dict:
         per_algo = {}
         for summary in sorted(out.glob("runs/*/summary.json")):
             s = json.loads(summary.read_text())
-            per_algo[s["algo"]] = {"wall_s": s["wall_time_s"], "compile_s": s["compile_time_s"]}
+            per_algo[s["algo"]] = {
+                "wall_s": s["wall_time_s"],
+                "compile_s": s["compile_time_s"],
+                "ahead_s": s.get("compiled_ahead_s", 0.0),
+            }
         shutil.rmtree(out, ignore_errors=True)
         result[label] = {"seconds": seconds, "returncode": proc.returncode, "per_algo": per_algo}
         log(f"evoac reproduce --seeds 100, {label} cache: {seconds:.1f} s (rc {proc.returncode})")
@@ -515,8 +519,9 @@ def render(
         "*whole-process* is from interpreter start to exit, in a fresh process. "
         "The ceiling runs the same actor network with no learning at the same batch shape, "
         "every lane stepping for the whole horizon with no masking, reset or learning, every "
-        "step counted. *Devices*: the CPU devices (one per core) the seeds are split over, for "
-        "training and ceiling alike.",
+        "step counted; each device runs its seeds both side by side and in the runner's groups "
+        "of seeds, and the ceiling is the faster. *Devices*: the CPU devices (one per core) the "
+        "seeds are split over, for training and ceiling alike.",
         "",
         "## References",
         "",
@@ -631,7 +636,10 @@ def render(
             "## `evoac reproduce --seeds 100` (five algorithms, CartPole-v0, paper presets)",
             "",
             "With the runner's default evaluation and `early_stop` off, as `reproduce` runs; "
-            "first with an empty compilation cache, then again with the cache it filled.",
+            "first with an empty compilation cache, then again with the cache it filled. "
+            "Each cell is the run's wall time (its compile time); every algorithm after the "
+            "first compiles ahead, in a thread while the previous one trains, which is outside "
+            "its wall time (`compiled_ahead_s` in its summary, shown as *ahead*).",
             "",
             "| cache | total s | "
             + " | ".join(f"{a} s (compile)" for a in reproduce["cold"]["per_algo"])
@@ -640,7 +648,10 @@ def render(
         ]
         for label, r in reproduce.items():
             cells = " | ".join(
-                f"{v['wall_s']:.1f} ({v['compile_s']:.1f})" for v in r["per_algo"].values()
+                f"{v['wall_s']:.1f} ({v['compile_s']:.1f})"
+                if not v.get("ahead_s")
+                else f"{v['wall_s']:.1f} (ahead {v['ahead_s']:.1f})"
+                for v in r["per_algo"].values()
             )
             rc = "" if r["returncode"] == 0 else f" (exit code {r['returncode']})"
             lines.append(f"| {label}{rc} | {r['seconds']:.1f} | {cells} |")

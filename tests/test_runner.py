@@ -165,16 +165,20 @@ def test_seeds_split_over_the_most_devices_that_divide_them():
         split_devices(6, requested=3)
 
 
+def assert_same_results(got, expected):
+    """Per-seed results and curves equal; parameters to float rounding (another program)."""
+    assert got[0]["per_seed"] == expected[0]["per_seed"]
+    assert got[1] == expected[1]
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), got[2], expected[2]
+    )
+
+
 def test_one_device_gives_the_results_of_two(a2c_batch, tmp_path):
     """The 8 seeds on 2 devices (4 each) equal the same 8 seeds on one device."""
-    summary, rows, params = a2c_batch
     one = run(tmp_path, A2C_OVERRIDES, **A2C_RUN, devices=1)
-    assert (summary["devices"], one[0]["devices"]) == (2, 1)
-    assert one[0]["per_seed"] == summary["per_seed"]
-    assert one[1] == rows
-    jax.tree.map(
-        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), one[2], params
-    )
+    assert (a2c_batch[0]["devices"], one[0]["devices"]) == (2, 1)
+    assert_same_results(one, a2c_batch)
 
 
 def test_seed_groups_hold_about_64_parallel_episodes():
@@ -190,14 +194,9 @@ def test_seed_groups_hold_about_64_parallel_episodes():
 
 def test_seeds_in_groups_give_the_results_of_all_side_by_side(a2c_batch, tmp_path):
     """4 seeds a device, stepped one at a time, give the results of all 4 side by side."""
-    summary, rows, params = a2c_batch
     grouped = run(tmp_path, A2C_OVERRIDES, **A2C_RUN, seed_group=1)
-    assert (summary["seed_group"], grouped[0]["seed_group"]) == (4, 1)
-    assert grouped[0]["per_seed"] == summary["per_seed"]
-    assert grouped[1] == rows
-    jax.tree.map(
-        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), grouped[2], params
-    )
+    assert (a2c_batch[0]["seed_group"], grouped[0]["seed_group"]) == (4, 1)
+    assert_same_results(grouped, a2c_batch)
 
 
 def test_a_failed_confirmation_keeps_a_passing_evaluation_from_solving():

@@ -164,6 +164,16 @@ def seed_group_size(
     return max(g for g in range(1, min(most, seeds_per_device) + 1) if seeds_per_device % g == 0)
 
 
+def _keep(cache: dict, key: tuple | None, value: Any) -> None:
+    """Remember `value` under `key` (most recently used last), at most `_COMPILED_CHUNKS_KEPT`."""
+    if key is None:
+        return
+    cache.pop(key, None)
+    cache[key] = value
+    while len(cache) > _COMPILED_CHUNKS_KEPT:
+        cache.pop(next(iter(cache)))
+
+
 def _all_finite(tree: Any) -> jax.Array:
     leaves = [
         jnp.all(jnp.isfinite(x))
@@ -406,21 +416,26 @@ class Trainer:
         carries in place spares a device-to-device split of every leaf (one small compile per
         leaf shape otherwise).
         """
-        key = (type(self), self.run, self.algo_config)
-        try:
-            init = _COMPILED_INITS.get(key)
-        except TypeError:  # a config with an unhashable field: no reuse
-            key, init = None, None
+        key = self.program_key
+        init = _COMPILED_INITS.get(key) if key else None
         if init is None:
             sharding = NamedSharding(self.mesh, P("seeds"))
             seeds = jax.ShapeDtypeStruct((len(self.seeds),), jnp.uint32)
             init = jax.jit(jax.vmap(self.init_carry), out_shardings=sharding)
             init = init.lower(seeds).compile()
-            if key is not None:
-                _COMPILED_INITS[key] = init
-                while len(_COMPILED_INITS) > _COMPILED_CHUNKS_KEPT:
-                    _COMPILED_INITS.pop(next(iter(_COMPILED_INITS)))
+        _keep(_COMPILED_INITS, key, init)
         return init(jnp.asarray(self.seeds, dtype=jnp.uint32))
+
+    @property
+    def program_key(self) -> tuple | None:
+        """Trainers of the same class and settings build the same programs: the key of this
+        one's compiled programs in the process (None if a config field is unhashable)."""
+        key = (type(self), self.run, self.algo_config)
+        try:
+            hash(key)
+        except TypeError:
+            return None
+        return key
 
     def place(self, carries: SeedCarry) -> SeedCarry:
         """Put every seed's carry on the device that trains it."""
@@ -434,21 +449,15 @@ class Trainer:
         A program compiled ahead (`compile_ahead`) is reused too; `compiled_ahead_s` then says
         how long that took, outside this run's wall time.
         """
-        key = (type(self), self.run, self.algo_config)
-        try:
-            compiled = _COMPILED_CHUNKS.pop(key, None)
-            self.compiled_ahead_s = _COMPILED_AHEAD_S.pop(key, 0.0)
-        except TypeError:  # a config with an unhashable field: no reuse
-            key, compiled = None, None
+        key = self.program_key
+        compiled = _COMPILED_CHUNKS.pop(key, None) if key else None
+        self.compiled_ahead_s = _COMPILED_AHEAD_S.pop(key, 0.0) if key else 0.0
         seconds = 0.0
         if compiled is None:
             start = time.perf_counter()
             compiled = self._chunk_fn.lower(carries, jnp.int32(0)).compile()
             seconds = time.perf_counter() - start
-        if key is not None:
-            _COMPILED_CHUNKS[key] = compiled  # most recently used last
-            while len(_COMPILED_CHUNKS) > _COMPILED_CHUNKS_KEPT:
-                _COMPILED_CHUNKS.pop(next(iter(_COMPILED_CHUNKS)))
+        _keep(_COMPILED_CHUNKS, key, compiled)
         return compiled, seconds
 
 
@@ -461,7 +470,8 @@ def compile_ahead(run: RunConfig, algo_config: Any) -> threading.Thread:
             trainer = Trainer(run, algo_config)
             start = time.perf_counter()
             trainer.compile(trainer.initial_carries())
-            _COMPILED_AHEAD_S[(Trainer, trainer.run, algo_config)] = time.perf_counter() - start
+            if trainer.program_key:
+                _COMPILED_AHEAD_S[trainer.program_key] = time.perf_counter() - start
 
     thread = threading.Thread(target=work, name="evoac-compile-ahead", daemon=True)
     thread.start()
