@@ -137,7 +137,7 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     best_s, compile_s = float("inf"), 0.0
     # The faster of all a device's seeds side by side and the runner's groups of seeds, each
     # with the seeds split over the CPU devices exactly as the runner splits them.
-    for shape in {rollouts, grouped if group < seeds // devices else rollouts}:
+    for shape in [rollouts, grouped] if group < seeds // devices else [rollouts]:
         fn, args = shape, (params, keys)
         if devices > 1:
             mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))

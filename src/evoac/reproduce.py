@@ -277,7 +277,7 @@ def reproduce(
             run, config, run_dir = job_run(entry, name)
             if ahead is not None:
                 ahead.join()  # compiled now, and not twice
-            ahead = None
+                ahead = None
             if i + 1 < len(jobs):
                 # The next algorithm compiles (one core) while this one trains; a run that is
                 # already there may be finished and need no program.
