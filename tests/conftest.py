@@ -33,16 +33,26 @@ def ctrl_c_after_first_checkpoint():
     from evoac.runner import CHECKPOINT_FILE
 
     def interrupt(train_call, out):
+        caught = threading.Event()
+
         def watch():
             while not (out / CHECKPOINT_FILE).exists():
                 time.sleep(0.002)
-            _thread.interrupt_main()
+            # Python discards a KeyboardInterrupt that lands in a garbage-collection callback
+            # (JAX registers one), as it can a real Ctrl-C: press again until one is caught.
+            while not caught.is_set():
+                _thread.interrupt_main()
+                caught.wait(0.02)
 
         watcher = threading.Thread(target=watch, daemon=True)
         watcher.start()
         with pytest.raises(KeyboardInterrupt):
-            train_call()
-            time.sleep(60)  # only reached if the run finished first; the caller's checks fail
+            try:
+                train_call()
+                time.sleep(60)  # only reached if the run finished first; the caller's checks fail
+            except KeyboardInterrupt:
+                caught.set()
+                raise
         watcher.join()
 
     return interrupt

@@ -182,7 +182,7 @@ def small_run(algo: str, seeds: int = 2, blocks: int = 4) -> tuple[RunConfig, ob
 def test_ctrl_c_then_resume_is_exact_for_every_algorithm(
     tmp_path, algo, ctrl_c_after_first_checkpoint
 ):
-    run, config = small_run(algo)
+    run, config = small_run(algo, blocks=8)  # time after the first checkpoint to press Ctrl-C
     ref = train(run, config, out=tmp_path / "ref", progress=False)
 
     out = tmp_path / "run"

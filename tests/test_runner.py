@@ -199,6 +199,25 @@ def test_seeds_in_groups_give_the_results_of_all_side_by_side(a2c_batch, tmp_pat
     assert_same_results(grouped, a2c_batch)
 
 
+def test_start_makes_the_carries_its_abstract_shapes_promise(a2c_batch):
+    """`start` compiles the initialisation beside the chunk, the chunk from the abstract
+    carries; the host-side stop flags agree with the traced ones."""
+    trainer = Trainer(RunConfig(**A2C_RUN), build_config("a2c", "paper", A2C_OVERRIDES))
+    abstract = trainer.abstract_carries()
+    carries, compiled, seconds = trainer.start()
+    assert seconds == 0.0  # the fixture's run compiled both programs in this process
+    assert jax.tree.structure(abstract) == jax.tree.structure(carries)
+    for want, got in zip(jax.tree.leaves(abstract), jax.tree.leaves(carries), strict=True):
+        assert (want.shape, want.dtype, want.sharding) == (got.shape, got.dtype, got.sharding)
+    carries = carries.replace(diverged=carries.diverged.at[2].set(True))
+    on_host = trainer.training_on_host(carries)
+    np.testing.assert_array_equal(on_host, np.asarray(jax.vmap(trainer._training)(carries)))
+    assert list(on_host) == [True, True, False] + [True] * 5
+    # the compiled chunk takes the carries made in place (no resharding, no recompile)
+    carries, _ = compiled(carries, np.int32(0))
+    assert int(np.asarray(carries.iteration)[0]) == trainer.iterations_per_block
+
+
 def test_a_failed_confirmation_keeps_a_passing_evaluation_from_solving():
     """Fixed rows: solved is the first evaluation that passes and whose confirmation passes."""
     history = History.from_rows(

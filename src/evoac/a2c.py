@@ -90,6 +90,9 @@ class A2C:
             config.actor_hidden, self.num_actions, config.activation, *norm
         )
         self.critic = networks.make_critic(config.critic_hidden, config.activation, *norm)
+        # The update's forward passes (a gradient through flax's `apply` is slower).
+        self.actor_batch = networks.batch_apply(self.actor)
+        self.critic_batch = networks.batch_apply(self.critic)
         self.actor_opt = self._optimizer(config.actor_lr)
         self.critic_opt = self._optimizer(config.critic_lr)
         self.episodes_per_iteration = config.episodes_per_update
@@ -129,11 +132,11 @@ class A2C:
 
     def losses(self, actor_params: Any, critic_params: Any, batch: Trajectory) -> tuple:
         cfg = self.config
-        values = self.critic.apply(critic_params, batch.obs)[..., 0]
+        values = self.critic_batch(critic_params, batch.obs)[..., 0]
         bootstrap = None
         if cfg.bootstrap_truncation:
             bootstrap = jax.lax.stop_gradient(
-                self.critic.apply(critic_params, batch.next_obs)[..., 0]
+                self.critic_batch(critic_params, batch.next_obs)[..., 0]
             )
         returns = jax.vmap(
             discounted_returns, in_axes=(0, 0, 0, None, 0 if bootstrap is not None else None)
@@ -145,7 +148,7 @@ class A2C:
             mean = (advantages * mask).sum() / count
             std = jnp.sqrt((((advantages - mean) * mask) ** 2).sum() / count)
             advantages = (advantages - mean) / (std + 1e-8)
-        logits = self.actor.apply(actor_params, batch.obs)
+        logits = self.actor_batch(actor_params, batch.obs)
         log_probs = jax.nn.log_softmax(logits)
         taken = jnp.take_along_axis(log_probs, batch.actions[..., None], axis=-1)[..., 0]
         entropy = -(jnp.exp(log_probs) * log_probs).sum(-1)

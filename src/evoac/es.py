@@ -413,7 +413,7 @@ class ES:
             config.obs_norm_clip,
         )
         self.novelty = NoveltySearch.from_settings(config)
-        template = networks.init_params(self.actor, jax.random.PRNGKey(0), self.obs_dim)
+        template = networks.param_template(self.actor, self.obs_dim)
         flat, self.unravel = ravel_pytree(exploration.trainable(template))
         self.num_dims = flat.shape[0]
         self.strategy = make_strategy(

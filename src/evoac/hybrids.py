@@ -250,7 +250,7 @@ class EvolutionaryA2C:
                 f"episodes_per_update={config.episodes_per_update}"
             )
         self.updates_per_member = config.a2c_episodes // config.episodes_per_update
-        template = networks.init_params(self.actor, jax.random.PRNGKey(0), self.a2c.obs_dim)
+        template = networks.param_template(self.actor, self.a2c.obs_dim)
         flat, self.unravel = ravel_pytree(exploration.trainable(template))
         self.novelty = NoveltySearch.from_settings(config)
         self.strategy = make_strategy(

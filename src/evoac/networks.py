@@ -8,6 +8,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from evoac import exploration
 
@@ -68,6 +69,13 @@ def init_params(net: MLP, key: jax.Array, obs_dim: int) -> Any:
     return net.init(key, jnp.zeros((obs_dim,)))
 
 
+def param_template(net: MLP, obs_dim: int) -> Any:
+    """Zeros shaped like `init_params(net, ...)`, made without running the initialisers (an
+    eager flax init compiles a few dozen small programs: half a second per algorithm)."""
+    shapes = jax.eval_shape(lambda key: init_params(net, key, obs_dim), jax.random.PRNGKey(0))
+    return jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), shapes)
+
+
 def _dense_without_dot(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
     """`x @ kernel + bias` as elementwise multiply-adds (see `forward`)."""
     if kernel.shape[0] <= 8:  # a few inputs (the observation): one multiply-add per input
@@ -91,6 +99,98 @@ def forward(net: MLP, variables: Any, x: jax.Array) -> jax.Array:
     for i in range(len(net.hidden_sizes)):
         x = act(_dense_without_dot(x, **layers[f"Dense_{i}"]))
     return _dense_without_dot(x, **layers[f"Dense_{len(net.hidden_sizes)}"])
+
+
+FEW = 8
+"""Layer widths up to this are unrolled into per-unit multiply-adds or sums (`_dense`)."""
+
+ACTIVATION_GRADS = {  # the derivative from the activation's output (all the backward keeps)
+    "relu": lambda y: (y > 0).astype(y.dtype),
+    "tanh": lambda y: 1.0 - y * y,
+}
+
+
+def _dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """`x @ kernel + bias` over a batch of steps, in the form XLA's CPU runs fastest."""
+    n_in, n_out = kernel.shape
+    if n_in <= FEW:
+        return bias + sum(x[..., i, None] * kernel[i] for i in range(n_in))
+    if n_out <= FEW:
+        return bias + jnp.stack([(x * kernel[:, k]).sum(-1) for k in range(n_out)], -1)
+    return x @ kernel + bias
+
+
+def _dense_grads(
+    x: jax.Array, dy: jax.Array, kernel: jax.Array, need_dx: bool
+) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+    """Gradients of `_dense` for the output cotangent `dy`: kernel, bias, and (if asked) x.
+
+    The kernel's gradient is a contraction over every step. Where one side has a few units,
+    it is a product and a sum per unit: 3x faster than the batched dot XLA's CPU runs
+    per learner at 50 learners x 200 steps.
+    """
+    n_in, n_out = kernel.shape
+    steps = tuple(range(x.ndim - 1))
+    if n_out <= FEW:
+        dkernel = jnp.stack([(x * dy[..., k, None]).sum(steps) for k in range(n_out)], -1)
+    elif n_in <= FEW:
+        dkernel = jnp.stack([(dy * x[..., i, None]).sum(steps) for i in range(n_in)], 0)
+    else:
+        dkernel = jnp.tensordot(x, dy, axes=(steps, steps))
+    dx = None
+    if need_dx:
+        if n_out <= FEW:
+            dx = sum(dy[..., k, None] * kernel[:, k] for k in range(n_out))
+        else:
+            dx = dy @ kernel.T
+    return dkernel, dy.sum(steps), dx
+
+
+def batch_apply(net: MLP) -> Any:
+    """`net.apply` for a batch of steps under a gradient, with a hand-written backward.
+
+    `fn(variables, x)` equals `net.apply(variables, x)` to rounding, and so does its gradient
+    with respect to the `"params"` (zero for the `"obs_norm"` statistics, as with `apply`; no
+    gradient reaches `x`). The backward reuses the forward's layer inputs and runs every
+    contraction as `_dense_grads` does: an A2C update at 50 learners took 2.0 ms under
+    autodiff of `apply` and takes 1.5 ms so (benchmarks/README.md).
+    """
+    act, act_grad = ACTIVATIONS[net.activation], ACTIVATION_GRADS[net.activation]
+    depth = len(net.hidden_sizes)
+
+    def run(variables: Any, x: jax.Array) -> tuple[jax.Array, list]:
+        if net.obs_norm:
+            x = exploration.normalize(variables[exploration.OBS_NORM], x, net.obs_norm_clip)
+        inputs = []
+        for i in range(depth + 1):
+            inputs.append(x)
+            x = _dense(x, **variables["params"][f"Dense_{i}"])
+            if i < depth:
+                x = act(x)
+        return x, inputs
+
+    @jax.custom_vjp
+    def fn(variables: Any, x: jax.Array) -> jax.Array:
+        return run(variables, x)[0]
+
+    def forward_pass(variables, x):
+        out, inputs = run(variables, x)
+        return out, (variables, inputs)
+
+    def backward_pass(residuals, dy):
+        variables, inputs = residuals
+        grads = {}
+        for i in reversed(range(depth + 1)):
+            kernel = variables["params"][f"Dense_{i}"]["kernel"]
+            dkernel, dbias, dx = _dense_grads(inputs[i], dy, kernel, need_dx=i > 0)
+            grads[f"Dense_{i}"] = {"kernel": dkernel, "bias": dbias}
+            if i > 0:  # inputs[i] is the previous layer's activation output
+                dy = dx * act_grad(inputs[i])
+        cotangents = jax.tree.map(jnp.zeros_like, variables) | {"params": grads}
+        return cotangents, None
+
+    fn.defvjp(forward_pass, backward_pass)
+    return fn
 
 
 def choose_action(logits: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:

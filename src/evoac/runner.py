@@ -33,6 +33,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -192,7 +193,9 @@ def enable_compilation_cache() -> str | None:
     The directory is `$EVOAC_COMPILATION_CACHE`, else `$XDG_CACHE_HOME/evoac/jax` (default
     `~/.cache/evoac/jax`); `EVOAC_COMPILATION_CACHE=0` turns it off, and a directory already
     set in `jax.config` is kept. JAX keys the cache on the program, its compile options and
-    the JAX version, so a stale entry is never used. Returns the directory in use, if any.
+    the JAX version, so a stale entry is never used. Programs are kept whatever their compile
+    time (JAX's default keeps only those over a second, which left out the initialisation,
+    0.7 s to compile in every process). Returns the directory in use, if any.
     """
     current = jax.config.jax_compilation_cache_dir
     if current:
@@ -207,6 +210,7 @@ def enable_compilation_cache() -> str | None:
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
 
 
@@ -284,6 +288,13 @@ class Trainer:
     def _training(self, carry: SeedCarry) -> jax.Array:
         stopped = carry.diverged | (carry.solved & carry.hit & self.run.early_stop)
         return ~stopped & (carry.iteration < self.total_iterations)
+
+    def training_on_host(self, carries: SeedCarry) -> np.ndarray:
+        """Which seeds still train, computed on the host from the few flags it needs (an
+        eager `vmap` would compile a handful of small programs in every run)."""
+        flags = ("diverged", "solved", "hit", "iteration")
+        host = {flag: np.asarray(getattr(carries, flag)) for flag in flags}
+        return self._training(carries.replace(**host))
 
     def _iteration(self, carry: SeedCarry, _) -> tuple[SeedCarry, dict]:
         key = jax.random.fold_in(carry.train_key, carry.iteration)
@@ -418,11 +429,14 @@ class Trainer:
         """
         key = self.program_key
         init = _COMPILED_INITS.get(key) if key else None
+        self.init_compile_s = 0.0
         if init is None:
+            start = time.perf_counter()
             sharding = NamedSharding(self.mesh, P("seeds"))
             seeds = jax.ShapeDtypeStruct((len(self.seeds),), jnp.uint32)
             init = jax.jit(jax.vmap(self.init_carry), out_shardings=sharding)
             init = init.lower(seeds).compile()
+            self.init_compile_s = time.perf_counter() - start
         _keep(_COMPILED_INITS, key, init)
         return init(jnp.asarray(self.seeds, dtype=jnp.uint32))
 
@@ -460,6 +474,27 @@ class Trainer:
         _keep(_COMPILED_CHUNKS, key, compiled)
         return compiled, seconds
 
+    def abstract_carries(self) -> SeedCarry:
+        """The shapes, dtypes and shardings of `initial_carries()`, computing nothing."""
+        seeds = jax.ShapeDtypeStruct((len(self.seeds),), jnp.uint32)
+        sharding = NamedSharding(self.mesh, P("seeds"))
+        return jax.tree.map(
+            lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding),
+            jax.eval_shape(jax.vmap(self.init_carry), seeds),
+        )
+
+    def start(self) -> tuple[SeedCarry, Any, float]:
+        """The initial carries, the compiled chunk, and the seconds compiling took (0 when
+        both were compiled before). The two programs compile side by side, a core each: the
+        initialisation alone takes 0.3 to 1.4 s to compile, all random initialisers."""
+        begin = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            chunk = pool.submit(self.compile, self.abstract_carries())
+            carries = self.initial_carries()
+            compiled, chunk_s = chunk.result()
+        compiled_now = chunk_s > 0 or self.init_compile_s > 0
+        return carries, compiled, time.perf_counter() - begin if compiled_now else 0.0
+
 
 def compile_ahead(run: RunConfig, algo_config: Any) -> threading.Thread:
     """Compile the program of a later run in a background thread (`reproduce` compiles the
@@ -469,7 +504,7 @@ def compile_ahead(run: RunConfig, algo_config: Any) -> threading.Thread:
         with contextlib.suppress(Exception):
             trainer = Trainer(run, algo_config)
             start = time.perf_counter()
-            trainer.compile(trainer.initial_carries())
+            trainer.start()
             if trainer.program_key:
                 _COMPILED_AHEAD_S[trainer.program_key] = time.perf_counter() - start
 
@@ -1104,15 +1139,14 @@ def _execute(
             elapsed_before, compile_s = checkpoint.elapsed_s, checkpoint.compile_s
             resumes = checkpoint.resumes + 1
         _remove_stale_temps(out)
-    if carries is None:
-        carries = trainer.initial_carries()
 
     def pending() -> bool:
-        still_training = np.asarray(jax.vmap(trainer._training)(carries))
-        return next_block < trainer.total_blocks and bool(still_training.any())
+        return next_block < trainer.total_blocks and bool(trainer.training_on_host(carries).any())
 
     compiled = None
-    if pending():
+    if carries is None:
+        carries, compiled, compile_s = trainer.start()
+    elif pending():
         compiled, seconds = trainer.compile(carries)
         compile_s += seconds
     with _progress(progress, trainer) as bar:
@@ -1177,9 +1211,7 @@ class _progress:
             + (f" · diverged {diverged}" if diverged else "")
         )
         # Seeds that stopped early count as done for the bar.
-        done = np.where(
-            ~np.asarray(jax.vmap(trainer._training)(carries)), trainer.run.max_episodes, episodes
-        )
+        done = np.where(~trainer.training_on_host(carries), trainer.run.max_episodes, episodes)
         self.progress.update(self.task, completed=int(done.sum()), stats=stats)
 
     def __exit__(self, *exc):
