@@ -217,6 +217,26 @@ def test_acting_forward_equals_the_network(hidden, activation, obs_dim, obs_norm
     np.testing.assert_array_equal(greedy, np.argmax(expected, -1))
 
 
+@pytest.mark.parametrize("num_actions", [2, 3])
+def test_greedy_actions_are_the_argmax_of_the_logits(num_actions):
+    """`act` and `evaluation_action` (two actions: the sign of a folded last layer) take the
+    most likely action, a tie going to action 0 as with argmax."""
+    actor = networks.make_actor((32,), num_actions)
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    variables = jax.vmap(lambda k: networks.init_params(actor, k, 4))(keys)
+    obs = 2.0 * jax.random.normal(jax.random.PRNGKey(4), (8, 500, 4))
+    expected = np.argmax(jax.vmap(actor.apply)(variables, obs), -1)
+    key = jax.random.PRNGKey(0)
+    acting = jax.vmap(lambda v, o: networks.act(actor, v, o, key, greedy=True))(variables, obs)
+    evaluating = jax.vmap(lambda v, o: networks.evaluation_action(actor, v, o, key, True))
+    np.testing.assert_array_equal(acting, expected)
+    np.testing.assert_array_equal(evaluating(variables, obs), expected)
+    assert 0 < expected.mean() < num_actions - 1 + 1e-9  # both kinds of action occur
+    tied = jax.tree.map(jnp.zeros_like, jax.tree.map(lambda x: x[0], variables))
+    assert int(networks.act(actor, tied, obs[0, 0], key, greedy=True)) == 0
+    assert int(networks.evaluation_action(actor, tied, obs[0, 0], key, True)) == 0
+
+
 @pytest.mark.parametrize(
     ("hidden", "activation", "obs_dim", "out_dim", "obs_norm"),
     [

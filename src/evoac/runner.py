@@ -334,7 +334,7 @@ class Trainer:
         greedy = self.run.eval_greedy
 
         def policy(obs, k):  # one policy, many episodes: multiply-adds (`networks.forward`)
-            return networks.choose_action(networks.forward(actor, actor_params, obs), k, greedy)
+            return networks.evaluation_action(actor, actor_params, obs, k, greedy)
 
         returns, _ = episode_returns(
             self.env, self.env_params, policy, key, self.spec.horizon,
