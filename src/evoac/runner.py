@@ -247,6 +247,7 @@ class Trainer:
         self.num_devices = split_devices(run.num_seeds, run.devices)
         self.mesh = Mesh(np.array(jax.devices()[: self.num_devices]), ("seeds",))
         self.compiled_ahead_s = 0.0  # see `compile`
+        self.init_compile_s = 0.0  # see `initial_carries`
         local_seeds = run.num_seeds // self.num_devices
         self.seed_group = seed_group_size(
             local_seeds, self.algorithm.parallel_episodes, run.seed_group
@@ -485,8 +486,9 @@ class Trainer:
 
     def start(self) -> tuple[SeedCarry, Any, float]:
         """The initial carries, the compiled chunk, and the seconds compiling took (0 when
-        both were compiled before). The two programs compile side by side, a core each: the
-        initialisation alone takes 0.3 to 1.4 s to compile, all random initialisers."""
+        both were compiled before). The initialisation (0.3 to 1.4 s to compile cold: its
+        random initialisers) compiles beside the chunk; as XLA's compile already uses both
+        of 2 cores, that hides only about 0.4 s there."""
         begin = time.perf_counter()
         with ThreadPoolExecutor(max_workers=1) as pool:
             chunk = pool.submit(self.compile, self.abstract_carries())
