@@ -76,9 +76,13 @@ def param_template(net: MLP, obs_dim: int) -> Any:
     return jax.tree.map(lambda leaf: np.zeros(leaf.shape, leaf.dtype), shapes)
 
 
+FEW = 8
+"""Layer widths up to this are unrolled into one multiply-add or sum per unit."""
+
+
 def _dense_without_dot(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
     """`x @ kernel + bias` as elementwise multiply-adds (see `forward`)."""
-    if kernel.shape[0] <= 8:  # a few inputs (the observation): one multiply-add per input
+    if kernel.shape[0] <= FEW:  # a few inputs (the observation): one multiply-add per input
         return bias + sum(x[..., i, None] * kernel[i] for i in range(kernel.shape[0]))
     return (x[..., :, None] * kernel).sum(-2) + bias
 
@@ -100,9 +104,6 @@ def forward(net: MLP, variables: Any, x: jax.Array) -> jax.Array:
         x = act(_dense_without_dot(x, **layers[f"Dense_{i}"]))
     return _dense_without_dot(x, **layers[f"Dense_{len(net.hidden_sizes)}"])
 
-
-FEW = 8
-"""Layer widths up to this are unrolled into per-unit multiply-adds or sums (`_dense`)."""
 
 ACTIVATION_GRADS = {  # the derivative from the activation's output (all the backward keeps)
     "relu": lambda y: (y > 0).astype(y.dtype),
