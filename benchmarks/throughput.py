@@ -14,8 +14,10 @@ runner's accounting: masked steps after an episode's end and evaluation episodes
   `env.step_env` for the whole horizon with no masking and no reset, every step counted: the
   raw cost of a policy-and-environment step at that batch width, with the seeds split over the
   CPU devices as the runner splits them (`evoac.runner.split_devices`). Each device runs its
-  seeds both side by side and in the runner's groups (`evoac.runner.seed_group_size`); the
-  ceiling is the faster of the two.
+  seeds both side by side and in the runner's groups (`evoac.runner.seed_group_size`), with
+  the algorithm's lanes per seed and with one per candidate or learner of a generation (ES
+  candidates take turns on a few lanes: fewer lanes must not lower the ceiling); the ceiling
+  is the fastest. ES candidates act as in training (`ES.candidate_action`).
 - **train-only**: `evoac.runner.train` of the algorithm's paper preset and default budget with
   `early_stop` off and a single one-episode evaluation at the end: the same kind of work as
   Stable-Baselines3's `learn`, which does not evaluate.
@@ -99,11 +101,13 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     env, env_params, spec = make_env("CartPole-v0")
     config = build_config(algo, "paper")
     algorithm = get_entry(algo).build(config, env, env_params, spec.horizon)
-    lanes = algorithm.parallel_episodes
-    # ES candidates act greedily (option greedy_actions); A2C learners sample their actions.
-    greedy = algo in ("es", "es-best", "vanilla-ea2c") and bool(
-        getattr(config, "greedy_actions", True)
-    )
+    # ES candidates act through `ES.candidate_action` (greedy by default); A2C learners sample
+    # their actions through `networks.act`.
+    es = getattr(algorithm, "es", algorithm)
+    if hasattr(es, "candidate_action"):
+        choose = es.candidate_action
+    else:
+        choose = lambda params, obs, key: networks.act(actor, params, obs, key, greedy=False)  # noqa: E731
     actor, horizon = algorithm.actor, spec.horizon
     obs_dim = int(env.observation_space(env_params).shape[0])
 
@@ -115,54 +119,54 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
 
         def body(carry, t):
             obs, state = carry
-            action = networks.act(actor, params, obs, jax.random.fold_in(policy_key, t), greedy)
+            action = choose(params, obs, jax.random.fold_in(policy_key, t))
             step_key = jax.random.fold_in(env_key, t)
             obs, state, reward, *_ = env.step_env(step_key, state, action, env_params)
             return (obs, state), reward
 
         return jax.lax.scan(body, (obs, state), jnp.arange(horizon))[1].sum()
 
-    keys = jax.random.split(jax.random.PRNGKey(0), seeds * lanes).reshape(seeds, lanes, 2)
-    params = jax.vmap(jax.vmap(lambda k: networks.init_params(actor, k, obs_dim)))(keys)
     rollouts = jax.vmap(jax.vmap(lane))
     devices = split_devices(seeds)
-    group = seed_group_size(seeds // devices, lanes)
+    best = {"steps_per_s": 0.0}
+    compile_s = 0.0
+    # Lanes per seed: the algorithm's, and one per candidate or learner of a generation (ES
+    # candidates take turns on a few lanes: fewer lanes must not make a lower ceiling).
+    for lanes in sorted({algorithm.parallel_episodes, getattr(config, "population_size", 1)}):
+        keys = jax.random.split(jax.random.PRNGKey(0), seeds * lanes).reshape(seeds, lanes, 2)
+        params = jax.vmap(jax.vmap(lambda k: networks.init_params(actor, k, obs_dim)))(keys)
+        group = seed_group_size(seeds // devices, lanes)
 
-    def grouped(params, keys):  # a device's seeds in groups, one after the other, as training
-        local = keys.shape[0]
-        split = lambda x: x.reshape(local // group, group, *x.shape[1:])  # noqa: E731
-        out = jax.lax.map(lambda a: rollouts(*a), jax.tree.map(split, (params, keys)))
-        return out.reshape(local, *out.shape[2:])
+        def grouped(params, keys, group=group):  # a device's seeds in groups, as training
+            local = keys.shape[0]
+            split = lambda x: x.reshape(local // group, group, *x.shape[1:])  # noqa: E731
+            out = jax.lax.map(lambda a: rollouts(*a), jax.tree.map(split, (params, keys)))
+            return out.reshape(local, *out.shape[2:])
 
-    best_s, compile_s = float("inf"), 0.0
-    # The faster of all a device's seeds side by side and the runner's groups of seeds, each
-    # with the seeds split over the CPU devices exactly as the runner splits them.
-    for shape in [rollouts, grouped] if group < seeds // devices else [rollouts]:
-        fn, args = shape, (params, keys)
-        if devices > 1:
-            mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))
-            fn = jax.shard_map(
-                fn, mesh=mesh, in_specs=P("seeds"), out_specs=P("seeds"), check_vma=False
-            )
-            args = jax.device_put(args, NamedSharding(mesh, P("seeds")))
-        start = time.perf_counter()
-        compiled = jax.jit(fn).lower(*args).compile()
-        compile_s = max(compile_s, time.perf_counter() - start)
-        jax.block_until_ready(compiled(*args))
-        for _ in range(repeats):
+        # The faster of all a device's seeds side by side and the runner's groups of seeds,
+        # each with the seeds split over the CPU devices exactly as the runner splits them.
+        for shape in [rollouts, grouped] if group < seeds // devices else [rollouts]:
+            fn, args = shape, (params, keys)
+            if devices > 1:
+                mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))
+                fn = jax.shard_map(
+                    fn, mesh=mesh, in_specs=P("seeds"), out_specs=P("seeds"), check_vma=False
+                )
+                args = jax.device_put(args, NamedSharding(mesh, P("seeds")))
             start = time.perf_counter()
+            compiled = jax.jit(fn).lower(*args).compile()
+            compile_s = max(compile_s, time.perf_counter() - start)
             jax.block_until_ready(compiled(*args))
-            best_s = min(best_s, time.perf_counter() - start)
-    steps = seeds * lanes * horizon
-    return {
-        "lanes": seeds * lanes,
-        "devices": devices,
-        "steps": steps,
-        "best_s": best_s,
-        "steps_per_s": steps / best_s,
-        "compile_s": compile_s,
-        "rss_mb": _rss_mb(),
-    }
+            best_s = float("inf")
+            for _ in range(repeats):
+                start = time.perf_counter()
+                jax.block_until_ready(compiled(*args))
+                best_s = min(best_s, time.perf_counter() - start)
+            steps = seeds * lanes * horizon
+            if steps / best_s > best["steps_per_s"]:
+                best = {"lanes": seeds * lanes, "steps": steps, "best_s": best_s}
+                best["steps_per_s"] = steps / best_s
+    return best | {"devices": devices, "compile_s": compile_s, "rss_mb": _rss_mb()}
 
 
 def worker_sb3(steps: int, threads: int) -> dict:

@@ -9,7 +9,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac.envs import ENV_SPECS, EvoacError, episode_returns, get_env_spec, make_env, rollout
+from evoac.envs import (
+    ENV_SPECS,
+    QUEUE_BLOCK,
+    EvoacError,
+    episode_returns,
+    get_env_spec,
+    make_env,
+    queued_episode_returns,
+    rollout,
+)
 
 
 def random_policy(obs, key):
@@ -102,6 +111,97 @@ def test_episode_returns_counts_only_valid_steps(cartpole):
     assert returns.shape == lengths.shape == (16,)
     np.testing.assert_array_equal(np.asarray(returns), np.asarray(lengths, dtype=np.float32))
     assert int(lengths.max()) < spec.horizon
+
+
+# ---- episodes taking turns on a few lanes ---------------------------------------------------
+
+
+def mixed_policy(params, obs, key):
+    """Action `params["high"]` where `obs @ params["w"] > 0`, else 0; random where
+    `params["random"]`."""
+    linear = jnp.where(obs @ params["w"] > 0, params["high"], 0)
+    return jnp.where(params["random"], random_policy(obs, key), linear)
+
+
+GOOD_WEIGHTS = {  # controllers that last the whole horizon (CartPole) or reach the goal
+    "CartPole-v0": ([0.05, 0.1, 1.0, 0.5], 1),
+    "MountainCar-v0": ([0.0, 1.0], 2),  # push the way the car moves
+}
+
+
+def mixed_population(num_episodes, seed, env_id="CartPole-v0"):
+    """Controllers from failing at once to the good one, and random ones."""
+    rng = np.random.default_rng(seed)
+    good, high = GOOD_WEIGHTS[env_id]
+    scale = rng.choice([0.0, 0.3, 1.0, 3.0], size=(num_episodes, 1))
+    w = np.asarray(good) + scale * rng.normal(size=(num_episodes, len(good)))
+    return {
+        "w": jnp.asarray(w, jnp.float32),
+        "random": jnp.asarray(rng.random(num_episodes) < 0.3),
+        "high": jnp.full(num_episodes, high, jnp.int32),
+    }
+
+
+def one_at_a_time(env_tuple, params, keys, horizon):
+    """Each episode alone: `rollout` with its own row of `params` and its key."""
+    env, env_params, _ = env_tuple
+
+    def one(p, k):
+        traj = rollout(env, env_params, lambda obs, pk: mixed_policy(p, obs, pk), k, horizon)
+        return traj.episode_return, traj.length
+
+    return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(params, keys))
+
+
+@pytest.mark.parametrize(
+    "env_id,num_episodes,horizon",
+    [
+        ("CartPole-v0", 60, 200),
+        ("CartPole-v0", 5, 200),
+        ("CartPole-v0", 40, 37),
+        ("MountainCar-v0", 30, 200),
+    ],
+)
+def test_queued_episodes_are_the_episodes_run_one_at_a_time(env_id, num_episodes, horizon):
+    env_tuple = make_env(env_id)
+    env, env_params, _ = env_tuple
+    params = mixed_population(num_episodes, seed=num_episodes, env_id=env_id)
+    keys = jax.random.split(jax.random.PRNGKey(1), num_episodes)
+    expected_returns, expected_lengths = one_at_a_time(env_tuple, params, keys, horizon)
+    run = jax.jit(
+        lambda p, k: queued_episode_returns(env, env_params, mixed_policy, p, k, horizon, lanes=3)
+    )
+    returns, lengths = jax.tree.map(np.asarray, run(params, keys))
+    np.testing.assert_array_equal(lengths, expected_lengths)
+    np.testing.assert_array_equal(returns, expected_returns)
+    # the check has teeth: episodes end between hand-overs, some early, some at the horizon
+    assert (lengths % QUEUE_BLOCK != 0).any()
+    assert (lengths == horizon).any() and (lengths < horizon).any()
+
+
+def test_queued_episodes_of_a_vmapped_batch_share_one_queue_and_stay_apart(cartpole):
+    env, env_params, spec = cartpole
+    members, per_member = 3, 20
+    params = mixed_population(members * per_member, seed=7)
+    keys = jax.random.split(jax.random.PRNGKey(2), members * per_member)
+    expected = one_at_a_time(cartpole, params, keys, spec.horizon)
+
+    def split(x):
+        return x.reshape(members, per_member, *x.shape[1:])
+
+    def queue(p, k):
+        return queued_episode_returns(env, env_params, mixed_policy, p, k, spec.horizon, lanes=2)
+
+    batched = jax.jit(jax.vmap(queue))(jax.tree.map(split, params), split(keys))
+    for got, want in zip(batched, expected, strict=True):
+        assert got.shape == (members, per_member)
+        np.testing.assert_array_equal(np.asarray(got).reshape(-1), want)
+    # unbatched leaves (one policy for every member) are broadcast
+    shared = jax.tree.map(lambda x: x[:per_member], params)
+    returns, _ = jax.jit(jax.vmap(queue, in_axes=(None, 0)))(shared, split(keys))
+    for m in range(members):
+        alone = one_at_a_time(cartpole, shared, split(keys)[m], spec.horizon)[0]
+        np.testing.assert_array_equal(np.asarray(returns[m]), alone)
 
 
 # ---- parity with Gymnasium ------------------------------------------------------------------

@@ -165,3 +165,31 @@ def test_strategy_same_in_python_loop_and_lax_scan(es):
     # and it maximises: the mean moved towards the optimum
     start = float(sphere(jnp.zeros((1, 4)))[0])
     assert float(sphere(looped.mean[None])[0]) > start + 1.0
+
+
+def test_candidates_taking_turns_on_lanes_score_as_one_lane_each():
+    import dataclasses
+
+    from evoac.envs import make_env
+    from evoac.registry import build_config, get_entry
+
+    env, env_params, spec = make_env("CartPole-v0")
+    config = build_config("es", "paper")
+    queued = get_entry("es").build(config, env, env_params, spec.horizon)
+    side_by_side = get_entry("es").build(
+        dataclasses.replace(config, candidate_lanes=0), env, env_params, spec.horizon
+    )
+    assert queued.lanes == 4 and side_by_side.lanes == config.population_size
+    seeds = 3
+    states = jax.vmap(queued.init)(jax.random.split(jax.random.PRNGKey(0), seeds))
+    # wide noise: candidates from falling at once to balancing for the whole horizon
+    population = jax.vmap(
+        lambda s, k: s.strategy.mean + 3.0 * jax.random.normal(k, (50, queued.num_dims))
+    )(states, jax.random.split(jax.random.PRNGKey(1), seeds))
+    keys = jax.random.split(jax.random.PRNGKey(2), seeds)
+    a = jax.jit(jax.vmap(queued.evaluate_candidates))(population, keys)
+    b = jax.jit(jax.vmap(side_by_side.evaluate_candidates))(population, keys)
+    np.testing.assert_array_equal(np.asarray(a.lengths), np.asarray(b.lengths))
+    np.testing.assert_array_equal(np.asarray(a.returns), np.asarray(b.returns))
+    lengths = np.asarray(a.lengths)
+    assert lengths.min() < 20 and lengths.max() == spec.horizon

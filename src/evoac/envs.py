@@ -8,7 +8,9 @@ A rollout steps one episode in a `while_loop` that stops as soon as the episode,
 never computed. Two small `custom_vmap` helpers keep that loop cheap when batched (an
 unbatched loop condition and step counter, plain update-slices for the trajectory buffers),
 and a few process-wide settings at the end of this module make the CPU programs compile and
-run faster (see benchmarks/README.md).
+run faster (see benchmarks/README.md). Where only returns are needed, many episodes can instead
+take turns on a few lanes (`queued_episode_returns`, ES generations), the same episodes step
+for step.
 """
 
 from __future__ import annotations
@@ -314,6 +316,152 @@ def episode_returns(
         return _episode_loop(env, env_params, policy, k, horizon, record, init)
 
     return jax.vmap(one)(jax.random.split(key, num_episodes))
+
+
+QUEUE_BLOCK = 8
+"""Steps a queue's lanes run between two hand-overs (see `queued_episode_returns`)."""
+QUEUE_MIN_LANES = 16
+"""Fewest lanes a queue runs on (at most one per episode)."""
+
+
+def queued_episode_returns(
+    env: Any,
+    env_params: Any,
+    policy: Callable[[Any, jax.Array, jax.Array], jax.Array],
+    params: Any,
+    keys: jax.Array,
+    horizon: int,
+    lanes: int,
+) -> tuple[jax.Array, jax.Array]:
+    """`(returns, lengths)` of one episode per key, run on a few lanes that take turns.
+
+    Episode `i` acts with `policy(params_i, obs, key)`, where `params_i` is row `i` of every
+    leaf of `params`, and is exactly episode `i` of `episode_returns` with `keys[i]` (same
+    keys, same steps). Side by side, a batch of episodes lasts as long as its longest: an ES
+    generation of 50 candidates averaging 53 steps ran 200 steps wide. Here each lane runs one
+    episode at a time and, every `QUEUE_BLOCK` steps, the lanes whose episode has ended record
+    it and start the next episodes nobody has started, until all have ended.
+
+    Under `vmap` the batch shares one queue (its episodes on `lanes` lanes per member of the
+    batch, at least `QUEUE_MIN_LANES`): a group of seeds keeps its lanes busy until all its
+    episodes are done, rather than each seed waiting for its own longest episode.
+    """
+    return _queue(env, env_params, policy, horizon, lanes)(params, keys)
+
+
+def _queue(env: Any, env_params: Any, policy: Callable, horizon: int, lanes: int) -> Callable:
+    @custom_batching.custom_vmap
+    def run(params, keys):
+        return _run_queue(env, env_params, policy, params, keys, horizon, lanes)
+
+    @run.def_vmap
+    def _run_vmap(axis_size, in_batched, params, keys):
+        params_batched, keys_batched = in_batched
+
+        def merge(x, batched):  # the batch axis into the episode axis
+            x = x if batched else jnp.broadcast_to(x, (axis_size, *x.shape))
+            return x.reshape(-1, *x.shape[2:])
+
+        per_member = keys.shape[1] if keys_batched else keys.shape[0]
+        # Calls back in, so that an enclosing vmap merges its axis too.
+        returns, lengths = _queue(env, env_params, policy, horizon, lanes * axis_size)(
+            jax.tree.map(merge, params, params_batched), merge(keys, keys_batched)
+        )
+        shape = (axis_size, per_member)
+        return (returns.reshape(shape), lengths.reshape(shape)), (True, True)
+
+    return run
+
+
+def _run_queue(
+    env: Any,
+    env_params: Any,
+    policy: Callable,
+    params: Any,
+    keys: jax.Array,
+    horizon: int,
+    lanes: int,
+) -> tuple[jax.Array, jax.Array]:
+    num_episodes = keys.shape[0]
+    lanes = min(max(lanes, QUEUE_MIN_LANES), num_episodes)
+    idle = num_episodes  # the episode index of a lane with nothing left to run
+
+    def split(key):  # the keys of `_episode_loop`
+        reset_key, run_key = jax.random.split(key)
+        return (reset_key, *jax.random.split(run_key))
+
+    reset_keys, policy_keys, env_keys = jax.vmap(split)(keys)
+    start_obs, start_state = jax.vmap(env.reset_env, in_axes=(0, None))(reset_keys, env_params)
+
+    def episode_start(index):  # what a lane needs to run episode `index` from its first step
+        rows = jnp.minimum(index, num_episodes - 1)
+        take = lambda tree: jax.tree.map(lambda x: x[rows], tree)  # noqa: E731
+        return {
+            "params": take(params),
+            "policy_key": policy_keys[rows],
+            "env_key": env_keys[rows],
+            "obs": start_obs[rows],
+            "state": take(start_state),
+        }
+
+    def lane_step(lane, t):
+        action = policy(lane["params"], lane["obs"], jax.random.fold_in(lane["policy_key"], t))
+        obs, state, reward, terminated, _ = env.step_env(
+            jax.random.fold_in(lane["env_key"], t), lane["state"], action, env_params
+        )
+        ended = terminated | env.is_truncated(state, env_params) | (t + 1 >= horizon)
+        return lane | {"obs": obs, "state": state}, reward, ended
+
+    def cond(carry):
+        return _any_lane(carry["finished"] < num_episodes)
+
+    def body(carry):
+        lane, t, ret, running = carry["lane"], carry["t"], carry["ret"], carry["running"]
+        for _ in range(QUEUE_BLOCK):  # an ended episode's lane steps on, masked, till the end
+            lane, reward, ended = jax.vmap(lane_step)(lane, t)
+            ret = jnp.where(running, ret + reward, ret)
+            t = jnp.where(running, t + 1, t)
+            running = running & ~ended
+        done = ~running & (carry["index"] < idle)
+        # Return and length in one scatter: XLA's CPU scatter is a loop over the lanes.
+        slot = jnp.where(done, carry["index"], idle)  # out of bounds: dropped
+        row = jnp.stack([ret, t.astype(ret.dtype)], -1)  # lengths <= horizon: exact as floats
+        results = carry["results"].at[slot].set(row, mode="drop")
+        next_index = carry["waiting"] + jnp.cumsum(done) - 1
+        index = jnp.where(done, jnp.minimum(next_index, idle), carry["index"])
+
+        def restart(fresh, old):
+            return jnp.where(done.reshape(done.shape + (1,) * (fresh.ndim - 1)), fresh, old)
+
+        count = done.sum(dtype=jnp.int32)
+        return {
+            "lane": jax.tree.map(restart, episode_start(index), lane),
+            "index": index,
+            "running": running | (done & (index < idle)),
+            "t": jnp.where(done, 0, t),
+            "ret": jnp.where(done, jnp.zeros_like(ret), ret),
+            "waiting": carry["waiting"] + count,
+            "results": results,
+            "finished": carry["finished"] + count,
+        }
+
+    index = jnp.arange(lanes)
+    lane = episode_start(index)
+    one_lane = jax.tree.map(lambda x: x[0], lane)
+    reward = jax.eval_shape(lambda lane: lane_step(lane, jnp.int32(0))[1], one_lane)
+    carry = {
+        "lane": lane,
+        "index": index,
+        "running": jnp.ones(lanes, bool),
+        "t": jnp.zeros(lanes, jnp.int32),
+        "ret": jnp.zeros(lanes, reward.dtype),
+        "waiting": jnp.int32(lanes),
+        "results": jnp.zeros((num_episodes, 2), reward.dtype),
+        "finished": jnp.int32(0),
+    }
+    carry = jax.lax.while_loop(cond, body, carry)
+    results = carry["results"]
+    return results[:, 0], results[:, 1].astype(jnp.int32)
 
 
 # ---- process-wide speed settings (at import, before any computation) -----------------------

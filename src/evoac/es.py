@@ -36,7 +36,7 @@ from jax.flatten_util import ravel_pytree
 
 from evoac import exploration, networks
 from evoac.config import option
-from evoac.envs import EvoacError, env_dims, episode_returns
+from evoac.envs import EvoacError, env_dims, episode_returns, queued_episode_returns
 from evoac.exploration import EpisodeSummary, ExplorationSettings, NoveltySearch
 
 
@@ -370,6 +370,9 @@ class ESSettings(ExplorationSettings):
     antithetic: bool = option(False, "mirrored noise pairs eps, -eps")
     keep_parent: bool = option(False, "best ES: keep the parent unless a child beats it")
     greedy_actions: bool = option(True, "candidates act greedily (argmax) in their episode")
+    candidate_lanes: int = option(
+        4, "lanes per seed the candidates' episodes take turns on (0: one each)", low=0
+    )
     strategy_std: float | None = option(
         None, "evosax strategy: initial std (none: its tuned default)", low=0.0, low_open=True
     )
@@ -399,6 +402,11 @@ class ES:
     With the exploration options, the fitness mixes return and novelty ranks and the
     candidates' observations update the running statistics the actor normalises with (the
     strategy only ever sees the trainable parameters).
+
+    A generation's episodes take turns on `candidate_lanes` lanes per seed, shared by the
+    seeds trained side by side (`envs.queued_episode_returns`): with one lane per candidate, a
+    generation lasted its longest episode. es at 100 seeds trained 2.7x as fast, es-best 2.0x,
+    vanilla-ea2c 1.8x (benchmarks/README.md); each candidate's episode is the same either way.
     """
 
     def __init__(self, config: ESConfig, env: Any, env_params: Any, horizon: int):
@@ -431,7 +439,12 @@ class ES:
             strategy_lr=config.strategy_lr,
         )
         self.episodes_per_iteration = config.population_size
-        self.parallel_episodes = config.population_size  # side by side in a rollout
+        # Candidates' episodes run on a few lanes per seed that take turns, except where an
+        # exploration option needs their observations: then one lane each, side by side.
+        self.lanes = config.population_size
+        if config.candidate_lanes and not self.explores:
+            self.lanes = min(config.candidate_lanes, config.population_size)
+        self.parallel_episodes = self.lanes
 
     @property
     def explores(self) -> bool:
@@ -461,14 +474,28 @@ class ES:
         """One episode per candidate, acting on observations normalised by `obs_stats`.
 
         Returns and lengths are `[population]`; final observations and observation moments
-        are only collected when an exploration option needs them (else None).
+        are only collected when an exploration option needs them (else None). Without them,
+        the episodes take turns on `candidate_lanes` lanes (`envs.queued_episode_returns`).
         """
+        keys = jax.random.split(key, population.shape[0])
+        if self.lanes < population.shape[0]:
+            table = jax.vmap(self.actor_variables, in_axes=(0, None))(population, obs_stats)
+            returns, lengths = queued_episode_returns(
+                self.env,
+                self.env_params,
+                self.candidate_action,
+                table,
+                jax.vmap(lambda k: jax.random.split(k, 1)[0])(keys),  # `episode_returns`'s
+                self.horizon,
+                self.lanes,
+            )
+            return EpisodeSummary(returns, lengths, None, None)
 
         def one(flat, k):
             params = self.actor_variables(flat, obs_stats)
 
             def policy(obs, pk):
-                return networks.act(self.actor, params, obs, pk, greedy=self.config.greedy_actions)
+                return self.candidate_action(params, obs, pk)
 
             if self.explores:
                 summary = exploration.episode_summaries(
@@ -480,7 +507,13 @@ class ES:
             )
             return EpisodeSummary(returns[0], lengths[0], None, None)
 
-        return jax.vmap(one)(population, jax.random.split(key, population.shape[0]))
+        return jax.vmap(one)(population, keys)
+
+    def candidate_action(self, params: Any, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """A candidate's action (multiply-adds, no dot: `networks.forward`)."""
+        return networks.evaluation_action(
+            self.actor, params, obs, key, greedy=self.config.greedy_actions
+        )
 
     def explore(
         self, obs_stats: Any, archive: Any, episodes: EpisodeSummary

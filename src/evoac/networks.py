@@ -88,13 +88,14 @@ def _dense_without_dot(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.
 
 
 def forward(net: MLP, variables: Any, x: jax.Array) -> jax.Array:
-    """`net.apply(variables, x)` without dot products, for evaluation episodes.
+    """`net.apply(variables, x)` without dot products, for evaluation and ES candidates.
 
     An evaluation runs one policy's weights on many episodes side by side; there XLA's CPU
     dot is slower than multiply-adds, which fuse into the layers' other elementwise work:
-    es-best's evaluation at 100 seeds ran 1.2x to 1.3x as fast this way. Where every lane has
-    its own weights (candidates, learners) the two run alike, and gradients must go through
-    `net.apply` (the backward of these multiply-adds is far slower). They agree to rounding.
+    es-best's evaluation at 100 seeds ran 1.2x to 1.3x as fast this way, and ES candidates
+    taking turns on a few lanes (`envs.queued_episode_returns`) about 1.1x. Gradients must go
+    through `net.apply` or `batch_apply` (the backward of these multiply-adds is far slower).
+    They agree to rounding.
     """
     if net.obs_norm:
         x = exploration.normalize(variables[exploration.OBS_NORM], x, net.obs_norm_clip)
