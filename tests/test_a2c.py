@@ -276,11 +276,19 @@ def test_batch_apply_and_its_gradient_equal_flax(hidden, activation, obs_dim, ou
 
 
 def test_update_equals_an_update_through_flax_autodiff(cartpole):
-    """A2C's update (through `batch_apply`) takes the step plain autodiff of `apply` takes."""
+    """A2C's update (through `batch_apply`, the two-action fold) takes the step plain
+    autodiff of `apply` and a log-softmax over both logits takes."""
     env, params, spec = cartpole
     a2c = A2C(A2CConfig(entropy_coef=0.01, bootstrap_truncation=True), env, params, spec.horizon)
     reference = copy.copy(a2c)
     reference.actor_batch, reference.critic_batch = a2c.actor.apply, a2c.critic.apply
+
+    def log_softmax_over_both(actor_params, obs, actions):
+        log_probs = jax.nn.log_softmax(a2c.actor.apply(actor_params, obs))
+        taken = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+        return taken, -(jnp.exp(log_probs) * log_probs).sum(-1)
+
+    reference.log_prob_and_entropy = log_softmax_over_both
     state = jax.jit(a2c.init)(jax.random.PRNGKey(4))
     rng = np.random.default_rng(5)
     batch = random_batch(rng, 2, 30, a2c.obs_dim, [30, 17], truncate_last=[True, False])

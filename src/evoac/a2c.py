@@ -92,6 +92,7 @@ class A2C:
         self.critic = networks.make_critic(config.critic_hidden, config.activation, *norm)
         # The update's forward passes (a gradient through flax's `apply` is slower).
         self.actor_batch = networks.batch_apply(self.actor)
+        self.folded_actor_batch = networks.batch_apply(self.actor.clone(out_dim=1))  # 2 actions
         self.critic_batch = networks.batch_apply(self.critic)
         self.actor_opt = self._optimizer(config.actor_lr)
         self.critic_opt = self._optimizer(config.critic_lr)
@@ -130,6 +131,27 @@ class A2C:
         keys = jax.random.split(key, num_episodes)
         return jax.vmap(lambda k: rollout(self.env, self.env_params, policy, k, self.horizon))(keys)
 
+    def log_prob_and_entropy(
+        self, actor_params: Any, obs: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """`log pi(a|s)` of the actions taken, and the policy's entropy, at every step.
+
+        With two actions the softmax depends only on the difference of the two logits, so
+        the actor's last layer folds into one output (`networks.fold_two_actions`) and the
+        probabilities are logistic in it: one sum over the hidden units per step instead of
+        two, in the forward pass and in the backward (the update ran 1.2x as fast).
+        """
+        if self.num_actions == 2:
+            folded = networks.fold_two_actions(self.actor, actor_params)
+            difference = self.folded_actor_batch(folded, obs)[..., 0]  # logit 1 - logit 0
+            log_p1, log_p0 = -jax.nn.softplus(-difference), -jax.nn.softplus(difference)
+            p1 = jax.nn.sigmoid(difference)
+            entropy = -(p1 * log_p1 + (1.0 - p1) * log_p0)
+            return jnp.where(actions == 1, log_p1, log_p0), entropy
+        log_probs = jax.nn.log_softmax(self.actor_batch(actor_params, obs))
+        taken = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+        return taken, -(jnp.exp(log_probs) * log_probs).sum(-1)
+
     def losses(self, actor_params: Any, critic_params: Any, batch: Trajectory) -> tuple:
         cfg = self.config
         values = self.critic_batch(critic_params, batch.obs)[..., 0]
@@ -148,10 +170,7 @@ class A2C:
             mean = (advantages * mask).sum() / count
             std = jnp.sqrt((((advantages - mean) * mask) ** 2).sum() / count)
             advantages = (advantages - mean) / (std + 1e-8)
-        logits = self.actor_batch(actor_params, batch.obs)
-        log_probs = jax.nn.log_softmax(logits)
-        taken = jnp.take_along_axis(log_probs, batch.actions[..., None], axis=-1)[..., 0]
-        entropy = -(jnp.exp(log_probs) * log_probs).sum(-1)
+        taken, entropy = self.log_prob_and_entropy(actor_params, batch.obs, batch.actions)
         policy_loss = -(taken * advantages * mask).sum() / count
         entropy_mean = (entropy * mask).sum() / count
         value_loss = (((returns - values) ** 2) * mask).sum() / count

@@ -202,7 +202,7 @@ def choose_action(logits: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
     return jax.random.categorical(key, logits)
 
 
-def _fold_two_actions(net: MLP, variables: Any) -> Any:
+def fold_two_actions(net: MLP, variables: Any) -> Any:
     """A two-action actor's last layer as one output: the second logit minus the first."""
     last = f"Dense_{len(net.hidden_sizes)}"
     kernel, bias = variables["params"][last]["kernel"], variables["params"][last]["bias"]
@@ -225,7 +225,7 @@ def evaluation_action(
     over the hidden units instead of two and an argmax. Evaluations ran 1.3x as fast.
     """
     if greedy and net.out_dim == 2:
-        return _sign_action(forward(net, _fold_two_actions(net, variables), obs))
+        return _sign_action(forward(net, fold_two_actions(net, variables), obs))
     return choose_action(forward(net, variables, obs), key, greedy)
 
 
@@ -234,6 +234,6 @@ def act(actor: MLP, params: Any, obs: jax.Array, key: jax.Array, greedy: bool) -
     two actions, from the folded last layer of `evaluation_action`: ES generations 1.1x as
     fast)."""
     if greedy and actor.out_dim == 2:
-        folded = _fold_two_actions(actor, params)
+        folded = fold_two_actions(actor, params)
         return _sign_action(actor.clone(out_dim=1).apply(folded, obs))
     return choose_action(actor.apply(params, obs), key, greedy)
