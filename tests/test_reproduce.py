@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from evoac.reproduce import PAPER_ALGORITHMS, RUN_LAST, TABLE_COLUMNS, report, reproduce
+from evoac.reproduce import PAPER_ALGORITHMS, TABLE_COLUMNS, report, reproduce
 
 FIGURES_PER_RUN = ("episodes", "iterations")
 
@@ -50,12 +50,9 @@ def test_reproduce_writes_every_figure_and_the_comparisons(small_reproduction):
 
 def test_reproduce_compiles_the_next_algorithm_while_one_trains(small_reproduction):
     out, _ = small_reproduction
-    # a2c trains last (RUN_LAST), es first
-    run_order = [a for a in PAPER_ALGORITHMS if a not in RUN_LAST] + list(RUN_LAST)
-    assert run_order[0] == "es" and run_order[-1] == "a2c"
     summaries = [
         json.loads((out / "runs" / f"{algo}-paper" / "summary.json").read_text())
-        for algo in run_order
+        for algo in PAPER_ALGORITHMS
     ]
     assert summaries[0]["compiled_ahead_s"] == 0.0  # the first compiles in its own run
     for summary in summaries[1:]:

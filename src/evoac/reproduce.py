@@ -22,12 +22,6 @@ from evoac.registry import get_entry
 PAPER_ALGORITHMS = ("a2c", "es", "es-best", "vanilla-ea2c", "ea2c")
 PAPER_FIRST_HIT = {"es": 1160, "a2c": 266, "vanilla-ea2c": 226}
 """Episodes to reach reward 200 on CartPole, mean of 100 runs (paper section 3.1.1)."""
-RUN_LAST = ("a2c",)
-"""Algorithms `reproduce` trains after the others (tables keep the order asked for). Each
-program compiles while the run before it trains, so a run hides a compile only as long as it
-trains: a2c trains 5 s at 100 seeds, the others 7 s to 15 s. Run first, a2c's compile was
-exposed and the next one's half so; last, it compiles behind es's training (cold cache,
-`evoac reproduce --seeds 100`: 62.1 s first, see benchmarks/README.md for last)."""
 
 TABLE_COLUMNS = (
     "algo",
@@ -238,8 +232,7 @@ def reproduce(
     whole budget (first hit and solved do not depend on it).
     A run already in `out` with the same settings is reused (finished) or resumed (killed);
     `overwrite` retrains it. While one algorithm trains, the next one's program compiles in a
-    background thread (`evoac.runner.compile_ahead`; its summary's `compiled_ahead_s`); the
-    algorithms in `RUN_LAST` train after the others, for that overlap.
+    background thread (`evoac.runner.compile_ahead`; its summary's `compiled_ahead_s`).
     """
     from evoac.registry import build_config
     from evoac.runner import RunConfig, compile_ahead, make_progress, prepare_out_dir, train
@@ -255,14 +248,13 @@ def reproduce(
                 f"preset {name!r} is not defined for any of {', '.join(algorithms)}; "
                 f"presets: {', '.join(known)}"
             )
-    jobs = []  # (entry, preset name), in the order of the tables
+    jobs = []  # (entry, preset name)
     for entry in entries:
         own = [name for name in wanted if name in entry.presets] or ["paper"]
         jobs += [(entry, name) for name in own]
-    in_tables = list(jobs)
-    jobs.sort(key=lambda job: job[0].name in RUN_LAST)  # stable
     out = prepare_out_dir(Path(out))
     runs_dir = prepare_out_dir(out / "runs")
+    run_dirs = []
     bar = make_progress() if progress else None
     if bar is not None:
         bar.start()
@@ -300,12 +292,12 @@ def reproduce(
                 overwrite=overwrite,
                 resume=not overwrite,
             )
+            run_dirs.append(run_dir)
             if bar is not None:
                 bar.advance(overall)
     finally:
         if bar is not None:
             bar.stop()
-    run_dirs = [job_run(*job)[2] for job in in_tables]
     paths = report(run_dirs, out)
     _write_manifest(out, env_id, preset, num_seeds, run_dirs)
     return paths
