@@ -231,8 +231,7 @@ def evaluation_action(
 
 def act(actor: MLP, params: Any, obs: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
     """Sample an action from the categorical policy, or take its most likely action (with
-    two actions, from the folded last layer of `evaluation_action`: ES generations 1.1x as
-    fast)."""
+    two actions, from the folded last layer, as `evaluation_action` does)."""
     if greedy and actor.out_dim == 2:
         folded = fold_two_actions(actor, params)
         return _sign_action(actor.clone(out_dim=1).apply(folded, obs))
