@@ -204,6 +204,13 @@ def _write_row(axis: int) -> Callable[[jax.Array, jax.Array, jax.Array], jax.Arr
     return write
 
 
+def _episode_keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """An episode's reset, policy and environment keys (one place, so that a queued episode
+    is the episode `_episode_loop` runs)."""
+    reset_key, run_key = jax.random.split(key)
+    return (reset_key, *jax.random.split(run_key))
+
+
 def _episode_loop(
     env: Any,
     env_params: Any,
@@ -222,8 +229,7 @@ def _episode_loop(
     keeps stepping (lock-step work that is masked away) rather than paying for a select of its
     whole environment state at every step.
     """
-    reset_key, run_key = jax.random.split(key)
-    policy_key, env_key = jax.random.split(run_key)
+    reset_key, policy_key, env_key = _episode_keys(key)
     obs, state = env.reset_env(reset_key, env_params)
 
     def cond(carry):
@@ -386,11 +392,7 @@ def _run_queue(
     lanes = min(max(lanes, QUEUE_MIN_LANES), num_episodes)
     idle = num_episodes  # the episode index of a lane with nothing left to run
 
-    def split(key):  # the keys of `_episode_loop`
-        reset_key, run_key = jax.random.split(key)
-        return (reset_key, *jax.random.split(run_key))
-
-    reset_keys, policy_keys, env_keys = jax.vmap(split)(keys)
+    reset_keys, policy_keys, env_keys = jax.vmap(_episode_keys)(keys)
     start_obs, start_state = jax.vmap(env.reset_env, in_axes=(0, None))(reset_keys, env_params)
 
     def episode_start(index):  # what a lane needs to run episode `index` from its first step
