@@ -127,24 +127,13 @@ def _dense_grads(
 ) -> tuple[jax.Array, jax.Array, jax.Array | None]:
     """Gradients of `_dense` for the output cotangent `dy`: kernel, bias, and (if asked) x.
 
-    The kernel's gradient is a contraction over every step. Where one side has a few units,
-    it is a product and a sum per unit: 3x faster than the batched dot XLA's CPU runs
-    per learner at 50 learners x 200 steps.
+    The kernel's gradient is a contraction over every step: one dot, which XLA's CPU runs
+    7x as fast as products and sums per unit at 50 learners x 200 steps (those products are
+    written out whole before a reduction reads them).
     """
-    n_in, n_out = kernel.shape
     steps = tuple(range(x.ndim - 1))
-    if n_out <= FEW:
-        dkernel = jnp.stack([(x * dy[..., k, None]).sum(steps) for k in range(n_out)], -1)
-    elif n_in <= FEW:
-        dkernel = jnp.stack([(dy * x[..., i, None]).sum(steps) for i in range(n_in)], 0)
-    else:
-        dkernel = jnp.tensordot(x, dy, axes=(steps, steps))
-    dx = None
-    if need_dx:
-        if n_out <= FEW:
-            dx = sum(dy[..., k, None] * kernel[:, k] for k in range(n_out))
-        else:
-            dx = dy @ kernel.T
+    dkernel = jnp.tensordot(x, dy, axes=(steps, steps))
+    dx = dy @ kernel.T if need_dx else None
     return dkernel, dy.sum(steps), dx
 
 
@@ -153,9 +142,10 @@ def batch_apply(net: MLP) -> Any:
 
     `fn(variables, x)` equals `net.apply(variables, x)` to rounding, and so does its gradient
     with respect to the `"params"` (zero for the `"obs_norm"` statistics, as with `apply`; no
-    gradient reaches `x`). The backward reuses the forward's layer inputs and runs every
-    contraction as `_dense_grads` does: an A2C update at 50 learners took 2.0 ms under
-    autodiff of `apply` and takes 1.5 ms so (benchmarks/README.md).
+    gradient reaches `x`). The forward runs each layer as `_dense` does (multiply-adds where
+    a side is narrow, whose autodiff would be slow); the backward reuses the forward's layer
+    inputs and takes every contraction as one dot (`_dense_grads`): an A2C update at 50
+    learners takes 1.0 ms so and 1.8 ms under autodiff of `apply` (benchmarks/README.md).
     """
     act, act_grad = ACTIVATIONS[net.activation], ACTIVATION_GRADS[net.activation]
     depth = len(net.hidden_sizes)
