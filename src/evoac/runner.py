@@ -1156,16 +1156,32 @@ def _execute(
     with _progress(progress, trainer) as bar:
         if len(history):
             bar.update(trainer, carries, history)
+
+        def record(out_chunk: dict, snapshot: SeedCarry | None, block: int, elapsed: float) -> None:
+            history.add_chunk(trainer.seeds, out_chunk, trainer.spec.threshold)
+            if out is not None:
+                save_checkpoint(
+                    out, trainer, snapshot, history, block, digest, elapsed, compile_s, resumes
+                )
+            if snapshot is not None:
+                bar.update(trainer, snapshot, history)
+
+        # Each chunk is recorded (history, checkpoint, progress) while the next one runs, so
+        # the host's work does not leave the devices idle. The next call donates the carries:
+        # the checkpoint and the progress bar read a host copy.
+        finished = None
         while compiled is not None and pending():
             carries, out_chunk = compiled(carries, jnp.int32(next_block))
             next_block += trainer.chunk_blocks
-            history.add_chunk(trainer.seeds, out_chunk, trainer.spec.threshold)
-            if out is not None:
-                elapsed = elapsed_before + time.perf_counter() - start
-                save_checkpoint(
-                    out, trainer, carries, history, next_block, digest, elapsed, compile_s, resumes
-                )
-            bar.update(trainer, carries, history)
+            if finished is not None:
+                record(*finished)
+            snapshot = None
+            if out is not None or bar.enabled:
+                snapshot = jax.tree.map(lambda x: np.array(_to_host(x)), carries)
+            elapsed = elapsed_before + time.perf_counter() - start
+            finished = (out_chunk, snapshot, next_block, elapsed)
+        if finished is not None:
+            record(*finished)
     wall = elapsed_before + time.perf_counter() - start
     summary = build_summary(trainer, carries, history, wall, compile_s)
     summary["resumes"] = resumes
