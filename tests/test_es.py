@@ -88,6 +88,29 @@ def test_antithetic_noise_comes_in_mirrored_pairs(population_size):
     np.testing.assert_allclose(offsets[half:], -offsets[: population_size - half], atol=1e-6)
 
 
+def test_noise_is_standard_normal_and_the_same_however_it_is_traced():
+    """One noise per key, eager, jitted or vmapped, whatever JAX's default bit layout is set to
+    around it (the draw fixes its own), and standard normal draws."""
+    keys = jax.random.split(jax.random.PRNGKey(7), 4)
+    eager = np.stack([np.asarray(gaussian_noise(k, 50, 226, False)) for k in keys])
+    batched = jax.jit(jax.vmap(lambda k: gaussian_noise(k, 50, 226, False)))(keys)
+    np.testing.assert_array_equal(np.asarray(batched), eager)
+    for partitionable in (True, False):
+        with jax.threefry_partitionable(partitionable):
+            again = np.asarray(jax.jit(lambda k: gaussian_noise(k, 50, 226, False))(keys[0]))
+        np.testing.assert_array_equal(again, eager[0])
+    draws = eager.ravel()  # 45,200 draws
+    assert abs(draws.mean()) < 0.02 and abs(draws.std() - 1.0) < 0.02
+    assert abs(np.mean(draws**3)) < 0.05 and abs(np.mean(draws**4) - 3.0) < 0.1
+    # Each hash gives two draws, which land half an array apart: neither they nor
+    # neighbours may be related.
+    flat = eager.reshape(len(keys), -1)
+    half = flat.shape[1] // 2
+    assert abs(np.corrcoef(flat[:, :half].ravel(), flat[:, half:].ravel())[0, 1]) < 0.02
+    assert abs(np.corrcoef(draws[0::2], draws[1::2])[0, 1]) < 0.02
+    assert not np.allclose(eager[0], eager[1])
+
+
 def test_antithetic_pairs_with_equal_fitness_cancel():
     es = WeightedES(4, 0.1, 0.01, antithetic=True)
     state = es.init(jax.random.PRNGKey(0), jnp.asarray(MEAN))
