@@ -61,7 +61,10 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def worker_train(algo: str, seeds: int, budget: int, eval_mode: str) -> dict:
+def worker_train(algo: str, seeds: int, budget: int, eval_mode: str, repeats: int = 1) -> dict:
+    """One run; `repeats - 1` more in the same process (the compiled program reused) give the
+    steady time as the fastest run's, as the ceiling keeps its fastest repeat. `repeat_s` is
+    their time, which is not part of the first run's whole process."""
     from evoac.registry import build_config
     from evoac.runner import RunConfig, train
 
@@ -75,7 +78,14 @@ def worker_train(algo: str, seeds: int, budget: int, eval_mode: str) -> dict:
         eval_episodes=eval_episodes,
     )
     summary = train(run, build_config(algo, "paper"), progress=False)
+    steady_s = summary["wall_time_s"] - summary["compile_time_s"]
+    start = time.perf_counter()
+    for _ in range(repeats - 1):
+        again = train(run, build_config(algo, "paper"), progress=False)
+        steady_s = min(steady_s, again["wall_time_s"] - again["compile_time_s"])
     return {
+        "steady_s": steady_s,
+        "repeat_s": time.perf_counter() - start,
         "wall_s": summary["wall_time_s"],
         "compile_s": summary["compile_time_s"],
         "devices": summary["devices"],
@@ -313,7 +323,7 @@ def run_worker(kind: str, *args, timeout: float | None = 1800) -> dict:
     if proc.returncode != 0:
         return {"error": (err.strip().splitlines() or ["failed"])[-1][:200]}
     result = json.loads(out.strip().splitlines()[-1])
-    result["process_s"] = process_s
+    result["process_s"] = process_s - result.get("repeat_s", 0.0)
     return result
 
 
@@ -402,7 +412,9 @@ def main() -> None:
     for algo in algos:
         for seeds in seeds_list:
             ceiling = run_worker("ceiling", algo, seeds, 5)
-            train = run_worker("train", algo, seeds, budgets[algo], "train-only")
+            # Steady from the faster of two runs, but one at 1000 seeds (minutes each).
+            repeats = 2 if seeds <= 100 else 1
+            train = run_worker("train", algo, seeds, budgets[algo], "train-only", repeats)
             row = {
                 "algo": algo,
                 "seeds": seeds,
@@ -437,7 +449,7 @@ def main() -> None:
 def steady(run: dict) -> float | None:
     if "error" in run:
         return None
-    return run["train_steps"] / max(run["wall_s"] - run["compile_s"], 1e-9)
+    return run["train_steps"] / max(run.get("steady_s", run["wall_s"] - run["compile_s"]), 1e-9)
 
 
 def whole(run: dict) -> float | None:
@@ -519,7 +531,9 @@ def render(
         f"{', '.join(f'{a} {b}' for a, b in budgets.items())}.",
         "",
         "Env steps are training env steps (masked steps and evaluation episodes never count). "
-        "*Steady* excludes compilation (the runner's `wall_time_s - compile_time_s`); "
+        "*Steady* excludes compilation (the runner's `wall_time_s - compile_time_s`), the "
+        "faster of two runs in one process up to 100 seeds (one at 1000), as the ceiling keeps "
+        "its fastest repeat; "
         "*whole-process* is from interpreter start to exit, in a fresh process. "
         "The ceiling runs the same actor network with no learning at the same batch shape, "
         "every lane stepping for the whole horizon with no masking, reset or learning, every "
