@@ -238,7 +238,7 @@ def test_a_failed_confirmation_keeps_a_passing_evaluation_from_solving():
 def test_confirmation_is_charged_only_where_an_evaluation_passed(tmp_path):
     """es-best on CartPole passes its 5-episode evaluations early; each pass costs 20 more."""
     summary, rows, _ = run(
-        tmp_path, algo="es-best", num_seeds=2, max_episodes=500, eval_every=50, eval_episodes=5,
+        tmp_path, algo="es-best", num_seeds=2, max_episodes=1000, eval_every=50, eval_episodes=5,
         early_stop=False, confirm_episodes=20,
     )  # fmt: skip
     assert summary["confirm_episodes"] == 20
