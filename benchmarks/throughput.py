@@ -20,7 +20,9 @@ runner's accounting: masked steps after an episode's end and evaluation episodes
   is the fastest. ES candidates act as in training (`ES.candidate_action`).
 - **train-only**: `evoac.runner.train` of the algorithm's paper preset and default budget with
   `early_stop` off and a single one-episode evaluation at the end: the same kind of work as
-  Stable-Baselines3's `learn`, which does not evaluate.
+  Stable-Baselines3's `learn`, which does not evaluate. Up to 100 seeds it runs twice in its
+  process and the steady time (wall minus compile) is the faster run's, as the ceiling keeps
+  its fastest repeat; whole-process time is the first run's.
 - **default eval**: the same run with the runner's default evaluation (100 greedy episodes every
   50 training episodes), as `evoac train` and `evoac reproduce` run it.
 - **SB3 A2C**: `A2C("MlpPolicy", "CartPole-v0", device="cpu")` with its defaults; its steps/s is
