@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from evoac import exploration, networks
-from evoac.a2c import A2C, A2CConfig, discounted_returns
+from evoac.a2c import A2C, A2CConfig, discounted_returns, two_action_log_prob_and_entropy
 from evoac.envs import Trajectory
 
 
@@ -273,6 +273,31 @@ def test_batch_apply_and_its_gradient_equal_flax(hidden, activation, obs_dim, ou
         np.testing.assert_allclose(g, e, rtol=1e-4, atol=1e-5)
     if obs_norm:  # no gradient reaches the statistics, as with `apply`
         assert all(not np.any(leaf) for leaf in jax.tree.leaves(got_grads[exploration.OBS_NORM]))
+
+
+def test_two_action_derivatives_equal_autodiff_of_a_log_softmax():
+    """The written-out derivatives of the two-action log-probability and entropy are those
+    of a log-softmax over both logits, and stay finite for confident policies."""
+    difference = jnp.array([-40.0, -8.0, -1.3, 0.0, 0.4, 5.0, 40.0])
+    took_second = jnp.array([True, False, True, False, True, True, False])
+
+    def log_softmax_over_both(d, took):
+        log_probs = jax.nn.log_softmax(jnp.stack([jnp.zeros_like(d), d], -1))
+        taken = jnp.where(took, log_probs[..., 1], log_probs[..., 0])
+        return taken, -(jnp.exp(log_probs) * log_probs).sum(-1)
+
+    for output in (0, 1):  # log pi(a|s), entropy
+        got = jax.vmap(jax.grad(lambda d, a, i=output: two_action_log_prob_and_entropy(d, a)[i]))(
+            difference, took_second
+        )
+        expected = jax.vmap(jax.grad(lambda d, a, i=output: log_softmax_over_both(d, a)[i]))(
+            difference, took_second
+        )
+        assert np.all(np.isfinite(got))
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-7)
+    values = two_action_log_prob_and_entropy(difference, took_second)
+    for got, expected in zip(values, log_softmax_over_both(difference, took_second), strict=True):
+        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-7)
 
 
 def test_update_equals_an_update_through_flax_autodiff(cartpole):

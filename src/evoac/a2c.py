@@ -78,6 +78,34 @@ def discounted_returns(
     return rewards @ jnp.asarray(discounts.T, dtype=rewards.dtype)
 
 
+@jax.custom_jvp
+def two_action_log_prob_and_entropy(
+    difference: jax.Array, took_second: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """`log pi(a|s)` and the entropy of a two-action policy from its logit difference
+    `d = logit 1 - logit 0`: `log p1 = -softplus(-d)`, `log p0 = -softplus(d)`.
+
+    The derivatives are written out, `d log pi(a) / dd = [a = 1] - p1` and
+    `d entropy / dd = -p1 p0 d`: autodiff of the softplus and sigmoid takes two more
+    exponentials and their guards per step (the largest kernel of an A2C update).
+    """
+    log_p1, log_p0 = -jax.nn.softplus(-difference), -jax.nn.softplus(difference)
+    p1 = jax.nn.sigmoid(difference)
+    entropy = -(p1 * log_p1 + (1.0 - p1) * log_p0)
+    return jnp.where(took_second, log_p1, log_p0), entropy
+
+
+@two_action_log_prob_and_entropy.defjvp
+def _two_action_jvp(primals: tuple, tangents: tuple) -> tuple:
+    difference, took_second = primals
+    outputs = two_action_log_prob_and_entropy(difference, took_second)
+    p1 = jax.nn.sigmoid(difference)
+    d_difference = tangents[0]
+    d_taken = (took_second.astype(p1.dtype) - p1) * d_difference
+    d_entropy = -(p1 * (1.0 - p1) * difference) * d_difference
+    return outputs, (d_taken, d_entropy)
+
+
 class A2C:
     """A2C learner: static settings here, all changing data in `A2CState`."""
 
@@ -144,10 +172,7 @@ class A2C:
         if self.num_actions == 2:
             folded = networks.fold_two_actions(self.actor, actor_params)
             difference = self.folded_actor_batch(folded, obs)[..., 0]  # logit 1 - logit 0
-            log_p1, log_p0 = -jax.nn.softplus(-difference), -jax.nn.softplus(difference)
-            p1 = jax.nn.sigmoid(difference)
-            entropy = -(p1 * log_p1 + (1.0 - p1) * log_p0)
-            return jnp.where(actions == 1, log_p1, log_p0), entropy
+            return two_action_log_prob_and_entropy(difference, actions == 1)
         log_probs = jax.nn.log_softmax(self.actor_batch(actor_params, obs))
         taken = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
         return taken, -(jnp.exp(log_probs) * log_probs).sum(-1)
