@@ -2,6 +2,7 @@
 
 import _thread
 import os
+import signal
 import threading
 import time
 
@@ -33,6 +34,15 @@ def ctrl_c_after_first_checkpoint():
     from evoac.runner import CHECKPOINT_FILE
 
     def interrupt(train_call, out):
+        # `interrupt_main` acts only through Python's SIGINT handler, which a process started
+        # as a background job (`pytest ... &`) does not have: SIGINT comes in ignored.
+        previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+        try:
+            press_ctrl_c(train_call, out)
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+    def press_ctrl_c(train_call, out):
         caught = threading.Event()
 
         def watch():

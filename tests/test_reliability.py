@@ -45,6 +45,16 @@ def evoac_cmd(*args: object) -> list[str]:
     return [sys.executable, "-m", "evoac.cli", *map(str, args)]
 
 
+def evoac_cmd_taking_ctrl_c(*args: object) -> list[str]:
+    """`evoac_cmd` for a process that must take a Ctrl-C even when the tests run as a
+    background job (`pytest ... &`), whose children start with SIGINT ignored."""
+    start = (
+        "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "from evoac.cli import main; main(sys.argv[1:])"
+    )
+    return [sys.executable, "-c", start, *map(str, args)]
+
+
 def run_cli(*args: object) -> subprocess.CompletedProcess:
     return subprocess.run(evoac_cmd(*args), capture_output=True, text=True, timeout=600)
 
@@ -117,7 +127,9 @@ def test_sigkill_at_any_point_then_resume_gives_the_uninterrupted_results(tmp_pa
 
     # Kill point 2: Ctrl-C right after the first checkpoint of the resumed run.
     proc = subprocess.Popen(
-        evoac_cmd("train", "--resume", run, "--quiet"), stderr=subprocess.PIPE, text=True
+        evoac_cmd_taking_ctrl_c("train", "--resume", run, "--quiet"),
+        stderr=subprocess.PIPE,
+        text=True,
     )
     assert wait_for(proc, lambda: checkpoint_inode(run) is not None)
     proc.send_signal(signal.SIGINT)
