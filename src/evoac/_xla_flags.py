@@ -32,6 +32,11 @@ def xla_cpu_flags() -> tuple[str, ...]:
       is most of a short run.
     - One CPU device per core: XLA runs one device's program on about one core, so the runner
       splits the seeds over the devices (`RunConfig.devices`) to use every core.
+    - No LLVM loop strength reduction (`-disable-lsr`): it rewrites only the integer index
+      arithmetic of XLA's loops, yet took a quarter of the CPU time of compiling ea2c's
+      initialisation (its Threefry hashes are long chains of adds) and 7% of its chunk's.
+      Cold start-up 0.4 to 0.8 s shorter for the hybrids, the results bit for bit the same,
+      training as fast (benchmarks/README.md).
     - No YNNPACK reduce fusions: over the two actions of a policy (log-softmax, entropy) they
       are slower than XLA's own loops; without them A2C trains 11% faster at 100 seeds and
       ea2c 14%, the others the same (benchmarks/README.md).
@@ -39,6 +44,7 @@ def xla_cpu_flags() -> tuple[str, ...]:
     return (
         "--xla_cpu_use_fusion_emitters=false",
         "--xla_cpu_experimental_ynn_fusion_type=-reduce",
+        "--xla_backend_extra_options=-disable-lsr",
         f"--xla_force_host_platform_device_count={cpu_device_count()}",
     )
 
