@@ -351,12 +351,12 @@ class Trainer:
         carry, records = jax.lax.scan(self._iteration, carry, None, self.iterations_per_block)
         return carry, {"iterations": records, "evaluated": was_training & ~carry.diverged}
 
-    def _eval_block(self, carry: SeedCarry, evaluated: jax.Array, block: jax.Array) -> tuple:
-        """Evaluate the policy after a block (and confirm a pass, where asked)."""
-        eval_return = self.evaluate(
-            self.algorithm.policy_params(carry.algo_state),
-            jax.random.fold_in(carry.eval_key, block),
-        )
+    def _eval_block(
+        self, policy_params: Any, eval_key: jax.Array, evaluated: jax.Array, block: jax.Array
+    ) -> dict:
+        """Evaluate one seed's policy after a block (and confirm a pass, where asked)."""
+        eval_key = jax.random.fold_in(eval_key, block)
+        eval_return = self.evaluate(policy_params, eval_key)
         eval_return = jnp.where(evaluated, eval_return, jnp.nan)
         passed = evaluated & (eval_return >= self.spec.solve_score)
         eval_episodes = evaluated * self.run.eval_episodes
@@ -364,21 +364,21 @@ class Trainer:
         if self.confirm_episodes:
             # Computed for every seed (vmapped), used and charged only where the evaluation
             # passed; its start states are not the evaluation's.
-            confirm_key = jax.random.fold_in(jax.random.fold_in(carry.eval_key, block), 1)
-            confirm_return = self.evaluate(
-                self.algorithm.policy_params(carry.algo_state), confirm_key, self.confirm_episodes
-            )
+            confirm_key = jax.random.fold_in(eval_key, 1)
+            confirm_return = self.evaluate(policy_params, confirm_key, self.confirm_episodes)
             confirm_return = jnp.where(passed, confirm_return, jnp.nan)
             passed = passed & (confirm_return >= self.spec.solve_score)
             eval_episodes += jnp.isfinite(confirm_return) * self.confirm_episodes
-        carry = carry.replace(
-            eval_episodes=carry.eval_episodes + eval_episodes, solved=carry.solved | passed
-        )
-        return carry, {"eval_return": eval_return, "confirm_return": confirm_return}
+        return {
+            "eval_return": eval_return,
+            "confirm_return": confirm_return,
+            "passed": passed,
+            "eval_episodes": eval_episodes,
+        }
 
     def _in_groups(
-        self, fn: Any, size: int, carries: SeedCarry, active: jax.Array, *args: Any
-    ) -> tuple[SeedCarry, dict]:
+        self, fn: Any, size: int, carries: Any, active: jax.Array, *args: Any
+    ) -> tuple[Any, dict]:
         """`fn(carries, *args)` on groups of `size` seeds, one group after the other.
 
         A group with no `active` seed is skipped: its carries pass through, its outputs are
@@ -416,8 +416,17 @@ class Trainer:
                 jax.vmap(self._train_block), self.seed_group, carries, training
             )
             evaluated = trained["evaluated"]
-            score = lambda c, e: jax.vmap(self._eval_block, in_axes=(0, 0, None))(c, e, block)  # noqa: E731
-            carries, scores = self._in_groups(score, self.eval_group, carries, evaluated, evaluated)
+            # The groups take only what the evaluation reads (slicing every leaf of the
+            # carries into groups and back cost a kernel per leaf and direction).
+            policies = jax.vmap(self.algorithm.policy_params)(carries.algo_state)
+            score = lambda _, *a: ((), jax.vmap(self._eval_block, (0, 0, 0, None))(*a, block))  # noqa: E731
+            _, scores = self._in_groups(
+                score, self.eval_group, (), evaluated, policies, carries.eval_key, evaluated
+            )
+            carries = carries.replace(
+                eval_episodes=carries.eval_episodes + scores.pop("eval_episodes"),
+                solved=carries.solved | scores.pop("passed"),
+            )
             return carries, trained | scores
 
         return jax.lax.scan(body, carries, jnp.arange(self.chunk_blocks))
@@ -466,16 +475,24 @@ class Trainer:
         A program compiled ahead (`compile_ahead`) is reused too; `compiled_ahead_s` then says
         how long that took, outside this run's wall time.
         """
+        start = time.perf_counter()
+        compiled, lowered = self._lower_unless_compiled(carries)
+        if compiled is None:
+            compiled = self._keep_compiled(lowered.compile())
+        return compiled, time.perf_counter() - start if lowered is not None else 0.0
+
+    def _lower_unless_compiled(self, carries: SeedCarry) -> tuple[Any, Any]:
+        """`(compiled, None)` if this process has the chunk compiled, else `(None, lowered)`."""
         key = self.program_key
         compiled = _COMPILED_CHUNKS.pop(key, None) if key else None
         self.compiled_ahead_s = _COMPILED_AHEAD_S.pop(key, 0.0) if key else 0.0
-        seconds = 0.0
-        if compiled is None:
-            start = time.perf_counter()
-            compiled = self._chunk_fn.lower(carries, jnp.int32(0)).compile()
-            seconds = time.perf_counter() - start
-        _keep(_COMPILED_CHUNKS, key, compiled)
-        return compiled, seconds
+        if compiled is not None:
+            return self._keep_compiled(compiled), None
+        return None, self._chunk_fn.lower(carries, jnp.int32(0))
+
+    def _keep_compiled(self, compiled: Any) -> Any:
+        _keep(_COMPILED_CHUNKS, self.program_key, compiled)
+        return compiled
 
     def abstract_carries(self) -> SeedCarry:
         """The shapes, dtypes and shardings of `initial_carries()`, computing nothing."""
@@ -488,15 +505,20 @@ class Trainer:
 
     def start(self) -> tuple[SeedCarry, Any, float]:
         """The initial carries, the compiled chunk, and the seconds compiling took (0 when
-        both were compiled before). The initialisation (0.3 to 1.4 s to compile cold: its
-        random initialisers) compiles beside the chunk; as XLA's compile already uses both
-        of 2 cores, that hides only about 0.4 s there."""
+        both were compiled before).
+
+        The chunk is traced and lowered first (Python, one core), then XLA compiles it in a
+        thread while this one builds the initialisation (0.5 to 1 s to compile cold): XLA's
+        HLO passes run on one core, so the initialisation's compile takes the other; beside
+        the tracing it slowed the tracing instead (benchmarks/README.md)."""
         begin = time.perf_counter()
+        compiled, lowered = self._lower_unless_compiled(self.abstract_carries())
         with ThreadPoolExecutor(max_workers=1) as pool:
-            chunk = pool.submit(self.compile, self.abstract_carries())
+            chunk = pool.submit(lowered.compile) if lowered is not None else None
             carries = self.initial_carries()
-            compiled, chunk_s = chunk.result()
-        compiled_now = chunk_s > 0 or self.init_compile_s > 0
+            if chunk is not None:
+                compiled = self._keep_compiled(chunk.result())
+        compiled_now = lowered is not None or self.init_compile_s > 0
         return carries, compiled, time.perf_counter() - begin if compiled_now else 0.0
 
 
