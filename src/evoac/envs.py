@@ -414,13 +414,17 @@ def _run_queue(
         ended = terminated | env.is_truncated(state, env_params) | (t + 1 >= horizon)
         return lane | {"obs": obs, "state": state}, reward, ended
 
+    # Jitted, so that the block's unrolled steps trace and lower it once (0.2 s of vanilla-ea2c's
+    # start-up); XLA inlines the calls, so the program is the same.
+    lanes_step = jax.jit(jax.vmap(lane_step))
+
     def cond(carry):
         return _any_lane(carry["finished"] < num_episodes)
 
     def body(carry):
         lane, t, ret, running = carry["lane"], carry["t"], carry["ret"], carry["running"]
         for _ in range(QUEUE_BLOCK):  # an ended episode's lane steps on, masked, till the end
-            lane, reward, ended = jax.vmap(lane_step)(lane, t)
+            lane, reward, ended = lanes_step(lane, t)
             ret = jnp.where(running, ret + reward, ret)
             t = jnp.where(running, t + 1, t)
             running = running & ~ended
