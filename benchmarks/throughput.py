@@ -144,7 +144,8 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     compile_s = 0.0
     # Lanes per seed: the algorithm's, and one per candidate or learner of a generation (ES
     # candidates take turns on a few lanes: fewer lanes must not make a lower ceiling).
-    for lanes in sorted({algorithm.parallel_episodes, getattr(config, "population_size", 1)}):
+    per_seed = getattr(es, "lanes", algorithm.parallel_episodes)  # ES: its queue's lanes
+    for lanes in sorted({per_seed, getattr(config, "population_size", 1)}):
         keys = jax.random.split(jax.random.PRNGKey(0), seeds * lanes).reshape(seeds, lanes, 2)
         params = jax.vmap(jax.vmap(lambda k: networks.init_params(actor, k, obs_dim)))(keys)
         group = seed_group_size(seeds // devices, lanes)

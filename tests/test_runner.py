@@ -183,8 +183,9 @@ def test_one_device_gives_the_results_of_two(a2c_batch, tmp_path):
 
 def test_seed_groups_hold_about_64_parallel_episodes():
     # (seeds per device, parallel episodes per seed) -> seeds side by side
-    assert seed_group_size(50, 1) == 50  # a2c: all of them
-    assert seed_group_size(50, 50) == 1  # es, ea2c: one seed at a time
+    assert seed_group_size(50, 1) == 50  # a2c, vanilla-ea2c: all of them
+    assert seed_group_size(50, 0) == 50  # es, es-best: queued candidates do not count
+    assert seed_group_size(50, 50) == 1  # ea2c: one seed at a time
     assert seed_group_size(50, 2) == 25  # the largest divisor of 50 up to 32
     assert seed_group_size(7, 10) == 1
     assert seed_group_size(50, 50, requested=10) == 10

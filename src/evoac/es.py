@@ -453,7 +453,11 @@ class ES:
         self.lanes = config.population_size
         if config.candidate_lanes and not self.explores:
             self.lanes = min(config.candidate_lanes, config.population_size)
-        self.parallel_episodes = self.lanes
+        # Queued episodes never wait for the longest of a batch (a lane takes the next waiting
+        # episode when its own ends), so they do not limit the runner's seed groups
+        # (`runner.seed_group_size`): every seed of a device shares one queue.
+        queued = self.lanes < config.population_size
+        self.parallel_episodes = 0 if queued else self.lanes
 
     @property
     def explores(self) -> bool:

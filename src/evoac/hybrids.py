@@ -101,7 +101,7 @@ class VanillaEA2C:
         self.episodes_per_iteration = (
             self.es.episodes_per_iteration + self.a2c.episodes_per_iteration
         )
-        self.parallel_episodes = self.es.parallel_episodes  # the ES generation's, the wider
+        self.parallel_episodes = max(self.es.parallel_episodes, self.a2c.parallel_episodes)
 
     def init(self, key: jax.Array) -> VanillaEA2CState:
         learner_key, strategy_key = jax.random.split(key)

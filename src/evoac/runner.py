@@ -149,10 +149,12 @@ def seed_group_size(
     longest of all its episodes has ended. A small group keeps its tensors in cache and stops
     at its own longest episode: at 100 seeds (50 per device), ea2c trains 1.7x as fast one
     seed (50 learners) at a time as with all 50 seeds side by side; a2c, one episode per
-    seed, is fastest with all its seeds together. ES candidates take turns on 4 lanes per
-    seed (`ES.lanes`), shared by the seeds of a group: groups of 10, 25 or 50 seeds ran es
-    alike. `requested` 0 takes the largest divisor of the device's seeds with at most
-    `target` parallel episodes (at least one seed). Training and evaluation are grouped
+    seed, is fastest with all its seeds together. Queued ES candidates (`ES.lanes`) count as
+    no parallel episodes: a queue never waits for its longest episode, so all of a device's
+    seeds share one (es and es-best train alike in groups of 10 or 50 seeds, vanilla-ea2c
+    10% faster in one group of 50, which also compiles 0.5 s faster: no loop over groups).
+    `requested` 0 takes the largest divisor of the device's seeds with at most `target`
+    parallel episodes (at least one seed). Training and evaluation are grouped
     apart (`seed_group`, `eval_group` of a `Trainer`). Results depend on the grouping only
     through floating-point rounding.
     """
