@@ -125,6 +125,11 @@ def ea2c_paper(cartpole):
     return algo, jax.jit(algo.init)(jax.random.PRNGKey(0)), jax.jit(algo.next_generation)
 
 
+def population(algo: EvolutionaryA2C, state):
+    """The learners `state`'s next generation trains."""
+    return jax.jit(algo.population)(state)
+
+
 def distinct_members(ea2c_paper, algo=None):
     """A state for `algo` and a 'trained' population whose members all differ.
 
@@ -143,7 +148,7 @@ def distinct_members(ea2c_paper, algo=None):
             return x
         return x + 0.01 * jnp.arange(x.shape[0]).reshape((-1,) + (1,) * (x.ndim - 1))
 
-    return state, jax.tree.map(shift, state.members)
+    return state, jax.tree.map(shift, population(algo or ea2c_paper[0], state))
 
 
 @pytest.mark.parametrize("strategy", ["paper", "snes"])
@@ -158,20 +163,21 @@ def test_selection_picks_the_argmax_member_and_elitism_keeps_it(cartpole, ea2c_p
     new = next_generation(state, trained, fitness, jax.random.PRNGKey(1))
     assert_trees_equal(new.parent, member(trained, 1))
     assert float(new.parent_fitness) == 30.0
-    assert_trees_equal(member(new.members, 0), new.parent)
+    members = population(algo, new)
+    assert_trees_equal(member(members, 0), new.parent)
     assert_trees_equal(algo.policy_params(new), member(trained, 1).actor_params)
     for i in range(1, 4):
-        assert trees_differ(member(new.members, i).actor_params, new.parent.actor_params)
+        assert trees_differ(member(members, i).actor_params, new.parent.actor_params)
 
 
 def test_noise_touches_only_the_actor(ea2c_paper):
-    _, _, next_generation = ea2c_paper
+    algo, _, next_generation = ea2c_paper
     state, trained = distinct_members(ea2c_paper)
     fitness = jnp.array([1.0, 2.0, 4.0, 3.0])
     new = next_generation(state, trained, fitness, jax.random.PRNGKey(1))
-    parent = member(trained, 2)
+    parent, members = member(trained, 2), population(algo, new)
     for i in range(1, 4):
-        child = member(new.members, i)
+        child = member(members, i)
         assert_trees_equal(child.critic_params, parent.critic_params)
         assert_trees_equal(child.actor_opt_state, parent.actor_opt_state)
         assert_trees_equal(child.critic_opt_state, parent.critic_opt_state)
@@ -183,8 +189,9 @@ def test_without_elitism_every_member_is_a_noisy_copy(cartpole, ea2c_paper):
     algo = make_ea2c(cartpole, elitism=False)
     state, trained = distinct_members(ea2c_paper, algo)
     new = jax.jit(algo.next_generation)(state, trained, jnp.arange(4.0), jax.random.PRNGKey(1))
+    members = population(algo, new)
     for i in range(4):
-        assert trees_differ(member(new.members, i).actor_params, new.parent.actor_params)
+        assert trees_differ(member(members, i).actor_params, new.parent.actor_params)
 
 
 def test_fitness_by_selection_metric(cartpole):
@@ -204,7 +211,7 @@ def test_ea2c_step_trains_every_member_then_selects(ea2c_paper):
     assert int(metrics["train/episodes"]) == algo.episodes_per_iteration
     assert float(metrics["ea2c/fitness_best"]) == float(new.parent_fitness)
     assert float(new.parent_fitness) >= float(metrics["ea2c/fitness_mean"])
-    assert_trees_equal(member(new.members, 0), new.parent)
+    assert_trees_equal(member(population(algo, new), 0), new.parent)
     # The parent was trained: A2C moved its critic away from the initial one.
     assert trees_differ(new.parent.critic_params, state.parent.critic_params)
 

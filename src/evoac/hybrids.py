@@ -198,7 +198,7 @@ class EA2CConfig(NoveltySettings, A2CConfig):
 
 
 class EA2CState(struct.PyTreeNode):
-    members: A2CState  # leading axis [population]: the learners the next generation trains
+    spawn_key: jax.Array  # with `parent` and `strategy_state`: the next population (`population`)
     parent: A2CState  # the last selected member: the current policy and its critic
     parent_fitness: jax.Array
     strategy_state: Any
@@ -231,6 +231,11 @@ class EvolutionaryA2C:
 
     The current policy is the selected parent's actor. Initially the parent is a freshly
     initialised learner and the first population is spawned from it.
+
+    The state keeps the key the next population spawns from, not the population: `step`
+    spawns it first (`population(state)`, the same learners either way). Carrying 50 learners
+    (parameters and both Adam states) between iterations cost copies, selects and per-leaf
+    slices in the runner's loops: about 1 s of ea2c's 5.3 s compile (benchmarks/README.md).
 
     Exploration options: with novelty, the parent is the member with the best mix of return
     and novelty ranks (the descriptor is the mean final observation of the episodes its
@@ -278,7 +283,7 @@ class EvolutionaryA2C:
         flat, _ = ravel_pytree(exploration.trainable(parent.actor_params))
         strategy_state = self.strategy.init(strategy_key, flat)
         return EA2CState(
-            members=self.spawn(parent, strategy_state, spawn_key),
+            spawn_key=spawn_key,
             parent=parent,
             parent_fitness=jnp.float32(-jnp.inf),
             strategy_state=strategy_state,
@@ -287,6 +292,10 @@ class EvolutionaryA2C:
 
     def policy_params(self, state: EA2CState) -> Any:
         return state.parent.actor_params
+
+    def population(self, state: EA2CState) -> A2CState:
+        """The learners the next generation trains, leading axis [population]."""
+        return self.spawn(state.parent, state.strategy_state, state.spawn_key)
 
     def spawn(self, parent: A2CState, strategy_state: Any, key: jax.Array) -> A2CState:
         """The next population: actors asked from the strategy, the rest copied from `parent`."""
@@ -405,7 +414,7 @@ class EvolutionaryA2C:
         )
         strategy_state = self.strategy.tell(tell_key, state.strategy_state, flat_actors, score)
         return EA2CState(
-            members=self.spawn(parent, strategy_state, spawn_key),
+            spawn_key=spawn_key,
             parent=parent,
             parent_fitness=fitness[best],
             strategy_state=strategy_state,
@@ -414,7 +423,9 @@ class EvolutionaryA2C:
 
     def step(self, state: EA2CState, key: jax.Array) -> tuple[EA2CState, dict]:
         train_key, next_key = jax.random.split(key)
-        trained, fitness, descriptors, metrics = self.train_population(state.members, train_key)
+        trained, fitness, descriptors, metrics = self.train_population(
+            self.population(state), train_key
+        )
         if descriptors is not None:
             novelties = exploration.novelty(state.archive, descriptors, self.novelty.k)
             metrics["explore/novelty_mean"] = novelties.mean()
