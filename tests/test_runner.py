@@ -193,6 +193,21 @@ def test_seed_groups_hold_about_64_parallel_episodes():
         seed_group_size(50, 1, requested=3)
 
 
+@pytest.mark.parametrize(
+    ("algo", "overrides", "group"),
+    [
+        ("a2c", None, 50),
+        ("es", None, 50),  # one queue for all of a device's seeds
+        ("vanilla-ea2c", None, 50),
+        ("es", {"obs_norm": True}, 1),  # explores: one lane per candidate, side by side
+        ("ea2c", None, 1),  # 50 learners a seed
+    ],
+)
+def test_default_seed_groups_of_the_algorithms(algo, overrides, group):
+    trainer = Trainer(RunConfig(algo=algo, num_seeds=100), build_config(algo, "paper", overrides))
+    assert (trainer.num_devices, trainer.seed_group) == (2, group)
+
+
 def test_seeds_in_groups_give_the_results_of_all_side_by_side(a2c_batch, tmp_path):
     """4 seeds a device, stepped one at a time, give the results of all 4 side by side."""
     grouped = run(tmp_path, A2C_OVERRIDES, **A2C_RUN, seed_group=1)
