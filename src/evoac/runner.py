@@ -421,7 +421,11 @@ class Trainer:
             # The groups take only what the evaluation reads (slicing every leaf of the
             # carries into groups and back cost a kernel per leaf and direction).
             policies = jax.vmap(self.algorithm.policy_params)(carries.algo_state)
-            score = lambda _, *a: ((), jax.vmap(self._eval_block, (0, 0, 0, None))(*a, block))  # noqa: E731
+
+            def score(_, params, keys, evaluated):  # nothing passes through the groups
+                scores = jax.vmap(self._eval_block, in_axes=(0, 0, 0, None))
+                return (), scores(params, keys, evaluated, block)
+
             _, scores = self._in_groups(
                 score, self.eval_group, (), evaluated, policies, carries.eval_key, evaluated
             )
