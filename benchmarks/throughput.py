@@ -190,10 +190,14 @@ def worker_sb3(steps: int, threads: int) -> dict:
     warnings.filterwarnings("ignore")
     import torch
     from stable_baselines3 import A2C
+    from stable_baselines3.common.logger import Logger
 
     if threads:
         torch.set_num_threads(threads)
     model = A2C("MlpPolicy", "CartPole-v0", device="cpu", seed=0, verbose=0)
+    # A logger with no outputs: `learn` would otherwise make an empty SB3-<time> folder in
+    # the temporary directory on every run.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     setup_s = time.perf_counter() - start
     start = time.perf_counter()
     model.learn(total_timesteps=steps)
