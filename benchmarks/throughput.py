@@ -44,7 +44,9 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).resolve().parent
 QUICK_BUDGETS = {"a2c": 300, "es": 1000, "es-best": 1000, "vanilla-ea2c": 1020, "ea2c": 1000}
@@ -98,9 +100,34 @@ def worker_train(algo: str, seeds: int, budget: int, eval_mode: str, repeats: in
     }
 
 
-def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
+def ceiling_lane(env: Any, env_params: Any, choose: Callable, horizon: int) -> Callable:
+    """`lane(params, key) -> return`: one lane of the ceiling.
+
+    The lane steps for the whole horizon and every step counts: no masking, no reset (the
+    physics runs on past a fall, at the same cost), no learning, no evaluation.
+    `choose(params, obs, key)` is the algorithm's action function.
+    """
     import jax
     import jax.numpy as jnp
+
+    def lane(params: Any, key: Any) -> Any:
+        reset_key, policy_key, env_key = jax.random.split(key, 3)
+        obs, state = env.reset_env(reset_key, env_params)
+
+        def body(carry, t):
+            obs, state = carry
+            action = choose(params, obs, jax.random.fold_in(policy_key, t))
+            step_key = jax.random.fold_in(env_key, t)
+            obs, state, reward, *_ = env.step_env(step_key, state, action, env_params)
+            return (obs, state), reward
+
+        return jax.lax.scan(body, (obs, state), jnp.arange(horizon))[1].sum()
+
+    return lane
+
+
+def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
+    import jax
     import numpy as np
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
@@ -123,22 +150,7 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     actor, horizon = algorithm.actor, spec.horizon
     obs_dim = int(env.observation_space(env_params).shape[0])
 
-    def lane(params, key):
-        # Every lane steps for the whole horizon and every step counts: no masking, no reset
-        # (the physics runs on past a fall, at the same cost), no learning, no evaluation.
-        reset_key, policy_key, env_key = jax.random.split(key, 3)
-        obs, state = env.reset_env(reset_key, env_params)
-
-        def body(carry, t):
-            obs, state = carry
-            action = choose(params, obs, jax.random.fold_in(policy_key, t))
-            step_key = jax.random.fold_in(env_key, t)
-            obs, state, reward, *_ = env.step_env(step_key, state, action, env_params)
-            return (obs, state), reward
-
-        return jax.lax.scan(body, (obs, state), jnp.arange(horizon))[1].sum()
-
-    rollouts = jax.vmap(jax.vmap(lane))
+    rollouts = jax.vmap(jax.vmap(ceiling_lane(env, env_params, choose, horizon)))
     devices = split_devices(seeds)
     best = {"steps_per_s": 0.0}
     compile_s = 0.0

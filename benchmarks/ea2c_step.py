@@ -1,0 +1,151 @@
+"""Where one A2C step of ea2c's population goes, against the ceiling's rollout at that shape.
+
+    python benchmarks/ea2c_step.py                    # paper preset, 50 learners
+    python benchmarks/ea2c_step.py --generations 0,12 # untrained, and 12 generations on
+
+ea2c's ratio to its ceiling (`throughput.py`) is set by one A2C step of its population, run
+about 5,000 times per device in a 100-seed run: a rollout of every learner's episode side by
+side (to the longest of them) and one vmapped update. For each of `--generations`, this script
+trains one seed for that many generations (the episodes lengthen as it learns), then times,
+with a copy of that work on every CPU device at once (as a run keeps them all busy), each the
+fastest of 5 repeats of `--calls` calls:
+
+- `rollout`: `A2C.sample_episodes` of every learner (what the step records);
+- `ceiling`: the benchmark's ceiling lane (`throughput.ceiling_lane`) for the whole horizon
+  with the same learners' actors;
+- `update`: `A2C.update` of every learner on that batch;
+- `step`: `A2C.step` of every learner (rollout and update, as training runs it).
+
+and prints the ratio a run of such steps would have to its ceiling, what it would be with no
+update at all, and the update's time that would make it 40%. A whole run mixes the short
+episodes of its first generations with long ones: over 5,000 episodes they average about 130
+of 200 steps, and the longest of a step's 50 averages 179 (it is 200 in 72% of the steps; 20
+seeds), so a run's ratio is below that of a late step. Timings move 10% between runs on a
+shared machine: compare within a run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+from throughput import ceiling_lane
+
+from evoac import networks
+from evoac.envs import make_env
+from evoac.hybrids import EvolutionaryA2C
+from evoac.registry import build_config
+
+
+def on_every_device(fn: Callable, *args: Any) -> tuple[Callable, tuple]:
+    """`fn` jitted to run one copy of `args` on every CPU device at once, and those copies."""
+    devices = jax.devices()
+    mesh = Mesh(np.array(devices), ("devices",))
+    spread = jax.shard_map(
+        jax.vmap(fn), mesh=mesh, in_specs=P("devices"), out_specs=P("devices"), check_vma=False
+    )
+    copies = jax.tree.map(lambda x: jnp.stack([x] * len(devices)), args)
+    return jax.jit(spread), jax.device_put(copies, NamedSharding(mesh, P("devices")))
+
+
+def fastest_call_s(fn: Callable, *args: Any, calls: int) -> float:
+    """Seconds per call of `fn(*args)` on every device at once (compiled first), the fastest
+    of 5 repeats."""
+    fn, args = on_every_device(fn, *args)
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(5):
+        start = time.perf_counter()
+        for _ in range(calls):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        best = min(best, (time.perf_counter() - start) / calls)
+    return best
+
+
+def trained_population(algo: EvolutionaryA2C, generations: int, key: jax.Array) -> Any:
+    """The learners of generation `generations` of one seed (selection by `algo.fitness`)."""
+
+    def generation(state, key):
+        train_key, next_key = jax.random.split(key)
+        members = algo.population(state)
+        size = algo.config.population_size
+        trained, metrics = jax.vmap(algo.train_member)(members, jax.random.split(train_key, size))
+        return algo.next_generation(state, trained, algo.fitness(metrics, None), next_key), None
+
+    def run(key):
+        init_key, loop_key = jax.random.split(key)
+        keys = jax.random.split(loop_key, generations)
+        return jax.lax.scan(generation, algo.init(init_key), keys)[0]
+
+    return algo.population(jax.jit(run)(key))
+
+
+def report(algo: EvolutionaryA2C, generations: int, calls: int) -> None:
+    """Time one A2C step of the population after `generations` generations and print it."""
+    a2c, size, horizon = algo.a2c, algo.config.population_size, algo.horizon
+    members = trained_population(algo, generations, jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(1), size)
+
+    sample = jax.vmap(lambda member, key: a2c.sample_episodes(member.actor_params, key, 1))
+    batch = jax.jit(sample)(members, keys)
+
+    def choose(params, obs, key):
+        return networks.act(a2c.actor, params, obs, key, greedy=False)
+
+    ceiling = jax.vmap(ceiling_lane(algo.env, algo.env_params, choose, horizon))
+    timings = {
+        "rollout": fastest_call_s(sample, members, keys, calls=calls),
+        "ceiling": fastest_call_s(ceiling, members.actor_params, keys, calls=calls),
+        "update": fastest_call_s(jax.vmap(a2c.update), members, batch, calls=calls),
+        "step": fastest_call_s(jax.vmap(a2c.step), members, keys, calls=calls),
+    }
+    lengths = batch.valid.sum(-1)
+    steps, longest = int(lengths.sum()), int(lengths.max())
+    print(
+        f"{size} learners on each of {jax.device_count()} devices after {generations} "
+        f"generations: episodes of {steps / size:.0f} steps on average, the longest {longest} "
+        f"of {horizon}"
+    )
+    for name, seconds in timings.items():
+        print(f"  {name:8s} {seconds * 1e3:6.3f} ms")
+    ceiling_rate = size * horizon / timings["ceiling"]
+    ratio = steps / timings["step"] / ceiling_rate
+    without_update = steps / timings["rollout"] / ceiling_rate
+    needed = steps / (0.4 * ceiling_rate) - timings["rollout"]
+    print(f"  ours / ceiling {ratio:.0%}; with a free update {without_update:.0%}")
+    if needed > 0:
+        print(f"  40% needs the update at {needed * 1e3:.3f} ms (the rollout as measured)")
+    else:
+        print("  40% is out of reach here even with a free update (the episodes' lengths differ)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument(
+        "--generations", default="0,3,12", help="comma-separated training lengths to time after"
+    )
+    parser.add_argument("--calls", type=int, default=200, help="calls per timed repeat")
+    opts = parser.parse_args()
+    try:
+        counts = [int(part) for part in opts.generations.split(",")]
+    except ValueError:
+        parser.error(f"--generations {opts.generations!r}: expected integers like 0,3,12")
+    if any(count < 0 for count in counts):
+        parser.error(f"--generations {opts.generations!r}: counts must be 0 or more")
+
+    env, env_params, spec = make_env("CartPole-v0")
+    algo = EvolutionaryA2C(build_config("ea2c", "paper"), env, env_params, spec.horizon)
+    for count in counts:
+        report(algo, count, opts.calls)
+
+
+if __name__ == "__main__":
+    main()
