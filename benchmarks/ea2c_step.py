@@ -8,7 +8,7 @@ about 5,000 times per device in a 100-seed run: a rollout of every learner's epi
 side (to the longest of them) and one vmapped update. For each of `--generations`, this script
 trains one seed for that many generations (the episodes lengthen as it learns), then times,
 with a copy of that work on every CPU device at once (as a run keeps them all busy), each the
-fastest of 5 repeats of `--calls` calls:
+fastest of 5 repeats of `--calls` calls of a program that runs it 20 times in a loop:
 
 - `rollout`: `A2C.sample_episodes` of every learner (what the step records);
 - `ceiling`: the benchmark's ceiling lane (`throughput.ceiling_lane`) for the whole horizon
@@ -53,6 +53,10 @@ def on_every_device(fn: Callable, *args: Any) -> tuple[Callable, tuple]:
     )
     copies = jax.tree.map(lambda x: jnp.stack([x] * len(devices)), args)
     return jax.jit(spread), jax.device_put(copies, NamedSharding(mesh, P("devices")))
+
+
+INNER = 20
+"""Times a timed program runs its part (a call's dispatch is then a small share)."""
 
 
 def fastest_call_s(fn: Callable, *args: Any, calls: int) -> float:
@@ -101,16 +105,47 @@ def report(algo: EvolutionaryA2C, generations: int, calls: int) -> None:
         return networks.act(a2c.actor, params, obs, key, greedy=False)
 
     ceiling = jax.vmap(ceiling_lane(algo.env, algo.env_params, choose, horizon))
+    update, step = jax.vmap(a2c.update), jax.vmap(a2c.step)
+
+    # Each timed program runs its part INNER times in a loop, as a run's chunk does, with
+    # fresh keys (or the updated learners) every time so that nothing is loop-invariant,
+    # and every output used.
+    def fresh(keys, i):
+        return jax.vmap(jax.random.fold_in, (0, None))(keys, i)
+
+    def rollouts(members, keys):
+        def body(total, i):
+            return total + sum(
+                x.sum() for x in jax.tree.leaves(sample(members, fresh(keys, i)))
+            ), None
+
+        return jax.lax.scan(body, 0.0, jnp.arange(INNER))[0]
+
+    def ceilings(params, keys):
+        def body(total, i):
+            return total + ceiling(params, fresh(keys, i)).sum(), None
+
+        return jax.lax.scan(body, 0.0, jnp.arange(INNER))[0]
+
+    def updates(members, batch):
+        return jax.lax.scan(lambda m, _: (update(m, batch)[0], None), members, None, INNER)[0]
+
+    def steps_of(members, keys):
+        def body(members, i):
+            return step(members, fresh(keys, i))[0], None
+
+        return jax.lax.scan(body, members, jnp.arange(INNER))[0]
+
     timings = {
-        "rollout": fastest_call_s(sample, members, keys, calls=calls),
-        "ceiling": fastest_call_s(ceiling, members.actor_params, keys, calls=calls),
-        "update": fastest_call_s(jax.vmap(a2c.update), members, batch, calls=calls),
-        "step": fastest_call_s(jax.vmap(a2c.step), members, keys, calls=calls),
+        "rollout": fastest_call_s(rollouts, members, keys, calls=calls) / INNER,
+        "ceiling": fastest_call_s(ceilings, members.actor_params, keys, calls=calls) / INNER,
+        "update": fastest_call_s(updates, members, batch, calls=calls) / INNER,
+        "step": fastest_call_s(steps_of, members, keys, calls=calls) / INNER,
     }
     lengths = batch.valid.sum(-1)
     steps, longest = int(lengths.sum()), int(lengths.max())
     print(
-        f"{size} learners on each of {jax.device_count()} devices after {generations} "
+        f"{size} learners per device ({jax.device_count()} at once) after {generations} "
         f"generations: episodes of {steps / size:.0f} steps on average, the longest {longest} "
         f"of {horizon}"
     )
@@ -132,12 +167,14 @@ def main() -> None:
     parser.add_argument(
         "--generations", default="0,3,12", help="comma-separated training lengths to time after"
     )
-    parser.add_argument("--calls", type=int, default=200, help="calls per timed repeat")
+    parser.add_argument("--calls", type=int, default=10, help="calls per timed repeat")
     opts = parser.parse_args()
     try:
         counts = [int(part) for part in opts.generations.split(",")]
     except ValueError:
         parser.error(f"--generations {opts.generations!r}: expected integers like 0,3,12")
+    if opts.calls < 1:
+        parser.error(f"--calls {opts.calls}: expected 1 or more")
     if any(count < 0 for count in counts):
         parser.error(f"--generations {opts.generations!r}: counts must be 0 or more")
 
