@@ -75,21 +75,16 @@ def fastest_call_s(fn: Callable, *args: Any, calls: int) -> float:
 
 
 def trained_population(algo: EvolutionaryA2C, generations: int, key: jax.Array) -> Any:
-    """The learners of generation `generations` of one seed (selection by `algo.fitness`)."""
-
-    def generation(state, key):
-        train_key, next_key = jax.random.split(key)
-        members = algo.population(state)
-        size = algo.config.population_size
-        trained, metrics = jax.vmap(algo.train_member)(members, jax.random.split(train_key, size))
-        return algo.next_generation(state, trained, algo.fitness(metrics, None), next_key), None
+    """The learners one seed trains in generation `generations` (0: the first population)."""
+    init_key, loop_key = jax.random.split(key)
 
     def run(key):
-        init_key, loop_key = jax.random.split(key)
         keys = jax.random.split(loop_key, generations)
-        return jax.lax.scan(generation, algo.init(init_key), keys)[0]
+        return jax.lax.scan(lambda state, k: (algo.step(state, k)[0], None), algo.init(key), keys)[
+            0
+        ]
 
-    return algo.population(jax.jit(run)(key))
+    return algo.population(jax.jit(run)(init_key))
 
 
 def report(algo: EvolutionaryA2C, generations: int, calls: int) -> None:
