@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 
 import jax
@@ -303,8 +304,7 @@ def test_reproduce_falls_back_to_paper_for_algorithms_without_the_preset(tmp_pat
         max_episodes=40,
         progress=False,
     )
-    table = (tmp_path / "r" / "table.csv").read_text().splitlines()
-    assert table[1].startswith("a2c,paper,") and table[2].startswith("es,mountaincar,")
+    assert _runs_in_table(tmp_path / "r") == [("a2c", "paper"), ("es", "mountaincar")]
     with pytest.raises(EvoacError, match="not defined for any"):
         reproduce("MountainCar-v0", out=tmp_path / "x", preset="mountaincar", algorithms=("a2c",))
     assert not (tmp_path / "x").exists()
@@ -321,8 +321,18 @@ def test_reproduce_on_mountaincar_runs_the_paper_presets_beside_the_exploration_
         max_episodes=50,
         progress=False,
     )
-    rows = [line.split(",")[:2] for line in (tmp_path / "r" / "table.csv").read_text().splitlines()]
-    assert rows[1:] == [["a2c", "paper"], ["es", "paper"], ["es", "mountaincar"]]
+    assert _runs_in_table(tmp_path / "r") == [
+        ("a2c", "paper"),
+        ("es", "paper"),
+        ("es", "mountaincar"),
+    ]
+
+
+def _runs_in_table(out):
+    """The (algo, preset) of a reproduce's table.csv, in order (one row per unit, variant)."""
+    with open(out / "table.csv", newline="") as handle:
+        rows = [(r["algo"], r["preset"]) for r in csv.DictReader(handle)]
+    return list(dict.fromkeys(rows))
 
 
 def test_archive_and_statistics_are_checkpointed_and_resume_exactly(

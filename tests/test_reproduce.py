@@ -3,57 +3,135 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
-from evoac.reproduce import PAPER_ALGORITHMS, TABLE_COLUMNS, report, reproduce
+from evoac import survival
+from evoac.analysis import load_run
+from evoac.reproduce import TABLE_COLUMNS, report, reproduce
+from evoac.survival import UNITS
 
 FIGURES_PER_RUN = ("episodes", "iterations")
+# (algo, variant) of the runs: both variants where candidates choose, else the one there is.
+RUNS = [
+    ("a2c", "sampled"),
+    ("es", "greedy"),
+    ("es", "sampled"),
+    ("es-best", "greedy"),
+    ("es-best", "sampled"),
+    ("vanilla-ea2c", "greedy"),
+    ("vanilla-ea2c", "sampled"),
+    ("ea2c", "sampled"),
+]
 
 
 @pytest.fixture(scope="module")
 def small_reproduction(tmp_path_factory):
-    """All five systems, 2 seeds each, a budget of a few iterations."""
+    """All five systems in every variant, 2 seeds each, a budget of a few iterations."""
     out = tmp_path_factory.mktemp("reproduce")
     paths = reproduce("CartPole-v0", num_seeds=2, out=out, max_episodes=600, progress=False)
     return out, paths
 
 
-def test_reproduce_writes_both_tables_with_all_five_rows(small_reproduction):
+def _summaries(out):
+    return {
+        (algo, variant): json.loads(
+            (out / "runs" / f"{algo}-paper-{variant}" / "summary.json").read_text()
+        )
+        for algo, variant in RUNS
+    }
+
+
+def test_reproduce_writes_a_row_per_run_and_unit_with_the_censored_statistics(
+    small_reproduction,
+):
     out, _ = small_reproduction
     with open(out / "table.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
-    assert [r["algo"] for r in rows] == list(PAPER_ALGORITHMS)
-    assert set(TABLE_COLUMNS) <= set(rows[0])
-    paper = {r["algo"]: r["paper_first_hit"] for r in rows}
-    assert paper == {"a2c": "266", "es": "1160", "es-best": "", "vanilla-ea2c": "226", "ea2c": ""}
+    assert list(rows[0]) == list(TABLE_COLUMNS)
+    assert [(r["algo"], r["variant"], r["unit"]) for r in rows] == [
+        (algo, variant, unit) for algo, variant in RUNS for unit in UNITS
+    ]
+    assert {r["budget"] for r in rows if r["unit"] == "episodes"} == {"600.0"}  # one budget
+    by = {(r["algo"], r["variant"], r["unit"]): r for r in rows}
+    assert by["es", "greedy", "iterations"]["budget"] == "12.0"  # 600 episodes / 50
+    for row in rows:
+        assert 0 <= float(row["first_hit_rate"]) <= 1
+        # Every seed counts: the restricted mean is there even where no seed got there.
+        assert 0 < float(row["first_hit_rmst"]) <= float(row["budget"])
+        if float(row["first_hit_rate"]) < 0.5:
+            assert row["first_hit_km_median"] == ""  # not reached: no median
+    paper = {
+        (r["algo"], r["variant"]): r["paper_first_hit"] for r in rows if r["unit"] == "episodes"
+    }
+    assert paper["a2c", "sampled"] == "266" and paper["es", "sampled"] == "1160"
+    assert paper["ea2c", "sampled"] == ""
     markdown = (out / "table.md").read_text()
-    for algo in PAPER_ALGORITHMS:
-        assert f"| {algo} | paper |" in markdown
-    assert "First hit:" in markdown and "Solved:" in markdown
+    for algo, variant in RUNS:
+        assert f"| {algo} | paper | {variant} |" in markdown
+    assert "First hit:" in markdown and "right-censored" in markdown
 
 
-def test_reproduce_writes_every_figure_and_the_comparisons(small_reproduction):
+def test_reproduce_writes_every_figure_the_comparisons_and_the_verdict(small_reproduction):
     out, paths = small_reproduction
     figures = out / "figures"
-    for algo in PAPER_ALGORITHMS:
+    for algo, variant in RUNS:
         for kind in FIGURES_PER_RUN:
-            png = figures / f"{algo}-paper-{kind}.png"
+            png = figures / f"{algo}-paper-{variant}-{kind}.png"
             assert png.stat().st_size > 5000
-    assert (figures / "comparison.png").stat().st_size > 5000
-    assert (figures / "first-hit-distribution.png").stat().st_size > 5000
+    for name in ("comparison", "first-hit-distribution", "survival-episodes"):
+        assert (figures / f"{name}.png").stat().st_size > 5000
+    assert (figures / "survival-iterations.png").stat().st_size > 5000
     with open(out / "comparisons.csv", newline="") as handle:
         pairs = list(csv.DictReader(handle))
-    # 10 pairs of algorithms, each on first hit and on solved.
-    assert len(pairs) == 20
-    assert {p["measure"] for p in pairs} == {"first_hit", "solved"}
+    # 28 pairs of runs, on first hit and on solved, in three units.
+    assert len(pairs) == 28 * 2 * 3
+    assert {p["unit"] for p in pairs} == set(UNITS)
+    iterations = [p for p in pairs if p["unit"] == "iterations" and "ea2c (" in p["b"]]
+    assert {p["budget"] for p in iterations if p["b"].startswith("ea2c")} == {"2.0"}
+    verdict = (out / "verdict.md").read_text()
+    assert "ES is the slowest" in verdict and "E-A2C converges quickest" in verdict
+    assert verdict in (out / "comparisons.md").read_text()
+
+
+def test_every_seed_has_its_first_hit_source_and_bounds(small_reproduction):
+    out, _ = small_reproduction
+    sources = {
+        "a2c": {"a2c_episode"},
+        "es": {"es_candidate"},
+        "es-best": {"es_candidate"},
+        "vanilla-ea2c": {"es_candidate", "a2c_episode", "es_candidate+a2c_episode"},
+        "ea2c": {"member_training"},
+    }
+    for (algo, _), summary in _summaries(out).items():
+        per_iteration = summary["episodes_per_iteration"]
+        for seed in summary["per_seed"]:
+            assert "first_hit_source" in seed
+            if seed["first_hit_episodes"] is None:
+                assert seed["first_hit_source"] is None
+                continue
+            assert seed["first_hit_source"] in sources[algo]
+            lower = seed["first_hit_episodes"] - per_iteration + 1
+            assert seed["first_hit_episodes_lower"] == lower
+            assert seed["first_hit_steps_lower"] <= seed["first_hit_steps"]
+
+
+def test_a2c_and_a_hybrid_are_evaluated_at_the_same_marks_in_each_unit(small_reproduction):
+    out, _ = small_reproduction
+    for algo, variant in (("a2c", "sampled"), ("vanilla-ea2c", "greedy")):
+        run = load_run(out / "runs" / f"{algo}-paper-{variant}")
+        assert run.summary["iterations_per_evaluation"] == 1
+        trained = ~np.isnan(run.curves["train_episodes"])
+        # Iterations: an evaluation after every iteration a seed trained.
+        assert np.array_equal(~np.isnan(run.curves["eval_return_mean"]), trained)
+        # Episodes: solved is read at the same marks for both.
+        solved = survival.times(run, "solved", "episodes").events
+        assert all(v % survival.SOLVED_MARKS == 0 for v in solved if v is not None)
 
 
 def test_reproduce_compiles_the_next_algorithm_while_one_trains(small_reproduction):
     out, _ = small_reproduction
-    summaries = [
-        json.loads((out / "runs" / f"{algo}-paper" / "summary.json").read_text())
-        for algo in PAPER_ALGORITHMS
-    ]
+    summaries = list(_summaries(out).values())
     assert summaries[0]["compiled_ahead_s"] == 0.0  # the first compiles in its own run
     for summary in summaries[1:]:
         assert summary["compile_time_s"] == 0.0 and summary["compiled_ahead_s"] > 0.0

@@ -126,6 +126,7 @@ class A2C:
         self.critic_opt = self._optimizer(config.critic_lr)
         self.episodes_per_iteration = config.episodes_per_update
         self.parallel_episodes = config.episodes_per_update  # side by side in a rollout
+        self.episode_sources = ("a2c_episode",)
 
     def _optimizer(self, lr: float) -> optax.GradientTransformation:
         if self.config.max_grad_norm > 0:

@@ -1,13 +1,16 @@
-"""Statistics over seeds: interquartile mean and bootstrap confidence intervals.
+"""Statistics over seeds: interquartile mean, bootstrap confidence intervals, and censoring.
 
 Seeds that never reached a threshold have no episode count; aggregates of episode counts are
-over the seeds that did reach it, and the rate says how many those were.
+over the seeds that did reach it, and the rate says how many those were. The Kaplan-Meier
+functions instead count every seed: one that never got there within its budget is
+right-censored at that budget (it needed more than the budget, how much more is unknown).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,14 +72,23 @@ def episodes_or_inf(values: Sequence[float | None]) -> np.ndarray:
     return np.array([np.inf if v is None else float(v) for v in values])
 
 
+def censor(values: Sequence[float | None], budget: float) -> list[float | None]:
+    """`values` with those above `budget` (not reached within it) replaced by None."""
+    return [None if v is None or v > budget else float(v) for v in values]
+
+
 def probability_of_improvement(
-    x: Sequence[float | None], y: Sequence[float | None], seed: int = 0
+    x: Sequence[float | None], y: Sequence[float | None], seed: int = 0, budget: float | None = None
 ) -> dict:
     """P(a seed of X needs fewer episodes than a seed of Y), ties counting half.
 
-    'Never' counts as infinitely many episodes. Returns the estimate, its 95% percentile
-    bootstrap CI over seeds (scipy), and the two-sided Mann-Whitney U p-value.
+    'Never' counts as infinitely many episodes. With `budget`, values above it count as 'never'
+    too, so both sides are censored at the same budget and two censored seeds tie (half).
+    Returns the estimate, its 95% percentile bootstrap CI over seeds (scipy), and the two-sided
+    Mann-Whitney U p-value.
     """
+    if budget is not None:
+        x, y = censor(x, budget), censor(y, budget)
     a, b = episodes_or_inf(x), episodes_or_inf(y)
     if a.size == 0 or b.size == 0:
         return {"p_improvement": None, "ci95": [None, None], "p_value": None}
@@ -104,6 +116,83 @@ def probability_of_improvement(
     else:
         p_value = float(stats.mannwhitneyu(a, b, alternative="two-sided").pvalue)
     return {"p_improvement": estimate, "ci95": ci, "p_value": p_value}
+
+
+@dataclass(frozen=True, eq=False)
+class KMCurve:
+    """Kaplan-Meier survival P(T > t): `survival[i]` holds on [t[i], t[i+1]), t[0] = 0."""
+
+    t: np.ndarray
+    survival: np.ndarray
+    lo: np.ndarray  # pointwise 95% band of survival
+    hi: np.ndarray
+    n: int
+    events: int
+
+
+def km_curve(times: Sequence[float | None], censor_times: Sequence[float] | float) -> KMCurve:
+    """Kaplan-Meier estimate (scipy `ecdf`) from event times, None for seeds with no event.
+
+    `censor_times` is where follow-up ended: a scalar for all seeds, one per seed, or one per
+    None seed in order; it is used only for seeds with no event. The band is scipy's
+    "log-log" pointwise 95% CI; where that is undefined (survival 1 before any event, 0 after
+    the last) it collapses onto the survival estimate.
+    """
+    n = len(times)
+    if n == 0:
+        raise ValueError("km_curve needs at least one seed")
+    missing = [i for i, v in enumerate(times) if v is None]
+    if np.ndim(censor_times) == 0:
+        right = [float(censor_times)] * len(missing)
+    elif len(censor_times) == n:
+        right = [float(censor_times[i]) for i in missing]
+    elif len(censor_times) == len(missing):
+        right = [float(c) for c in censor_times]
+    else:
+        raise ValueError(f"{len(censor_times)} censor times for {n} seeds, {len(missing)} None")
+    uncensored = [float(v) for v in times if v is not None]
+    if min(uncensored + right) < 0:
+        raise ValueError("times must be >= 0")
+    sf = stats.ecdf(stats.CensoredData(uncensored=uncensored, right=right)).sf
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # undefined at S in {0, 1}: handled below
+        ci = sf.confidence_interval(0.95, method="log-log")
+    t, surv = sf.quantiles, sf.probabilities
+    lo = np.clip(np.where(np.isnan(ci.low.probabilities), surv, ci.low.probabilities), 0, 1)
+    hi = np.clip(np.where(np.isnan(ci.high.probabilities), surv, ci.high.probabilities), 0, 1)
+    if t[0] > 0:
+        t, surv, lo, hi = (np.insert(a, 0, v) for a, v in ((t, 0.0), (surv, 1), (lo, 1), (hi, 1)))
+    return KMCurve(t, surv, lo, hi, n, len(uncensored))
+
+
+def km_summary(
+    times: Sequence[float | None], censor_times: Sequence[float] | float, tau: float | None = None
+) -> dict:
+    """`{median, ci95, rmst, tau, n, events, rate}` of the Kaplan-Meier curve (see `km_curve`).
+
+    The median is the smallest t with survival <= 0.5 (with no censoring the lower median,
+    sorted[(n - 1) // 2]); its CI is read off the band: from the first t where the lower band
+    is <= 0.5 to the first where the upper band is. Each is None if not reached within
+    follow-up. `rmst` is the integral of survival over [0, tau], the last value carried past
+    the last observation; `tau` defaults to the largest event or censoring time.
+    """
+    curve = km_curve(times, censor_times)
+
+    def first_at_or_below_half(s: np.ndarray) -> float | None:
+        hit = np.flatnonzero(s <= 0.5 + 1e-12)  # a product of ratios can land a hair above 0.5
+        return float(curve.t[hit[0]]) if hit.size else None
+
+    tau = float(curve.t[-1] if tau is None else tau)
+    widths = np.clip(np.minimum(np.append(curve.t[1:], np.inf), tau) - curve.t, 0, None)
+    return {
+        "median": first_at_or_below_half(curve.survival),
+        "ci95": [first_at_or_below_half(curve.lo), first_at_or_below_half(curve.hi)],
+        "rmst": float(np.sum(curve.survival * widths)),
+        "tau": tau,
+        "n": curve.n,
+        "events": curve.events,
+        "rate": curve.events / curve.n,
+    }
 
 
 def mean_ci_band(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -231,14 +231,28 @@ def reproduce(
         str, typer.Option(help="comma-separated algorithms")
     ] = "a2c,es,es-best,vanilla-ea2c,ea2c",
     max_episodes: Annotated[
-        int | None, typer.Option(help="budget per seed [each algorithm's default]")
+        int | None,
+        typer.Option(
+            help="training-episode budget every algorithm shares [CartPole-v0 10000, "
+            "MountainCar-v0 5000, else 10000]"
+        ),
     ] = None,
+    variants: Annotated[
+        str,
+        typer.Option(
+            help="candidate actions, comma-separated: greedy (argmax), sampled, or both; "
+            "algorithms with one variant run it"
+        ),
+    ] = "greedy,sampled",
+    early_stop: Annotated[
+        bool, typer.Option(help="a seed stops once it has hit and solved (results unchanged)")
+    ] = True,
     overwrite: Annotated[
         bool, typer.Option(help="retrain runs already in --out (default: reuse or resume them)")
     ] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
 ) -> None:
-    """Train the paper's five systems and write tables, comparisons and figures."""
+    """Train the paper's five systems and write tables, comparisons, the verdict and figures."""
     from evoac.reproduce import reproduce as run_reproduce
 
     if seeds < 1:
@@ -246,8 +260,18 @@ def reproduce(
     if max_episodes is not None and max_episodes < 1:
         raise EvoacError(f"--max-episodes {max_episodes} is not allowed; expected >= 1")
     names = [a.strip() for a in algos.split(",") if a.strip()]
+    chosen = [v.strip() for v in variants.split(",") if v.strip()]
     paths = run_reproduce(
-        env, seeds, out, preset, names, max_episodes, progress=not quiet, overwrite=overwrite
+        env,
+        seeds,
+        out,
+        preset,
+        names,
+        max_episodes,
+        early_stop=early_stop,
+        progress=not quiet,
+        overwrite=overwrite,
+        variants=chosen,
     )
     print((out / "table.md").read_text())
     print(f"figures and tables: {out} ({len(paths)} files)")

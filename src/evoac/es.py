@@ -448,6 +448,7 @@ class ES:
             strategy_lr=config.strategy_lr,
         )
         self.episodes_per_iteration = config.population_size
+        self.episode_sources = ("es_candidate",)
         # Candidates' episodes run on a few lanes per seed that take turns, except where an
         # exploration option needs their observations: then one lane each, side by side.
         self.lanes = config.population_size

@@ -102,6 +102,7 @@ class VanillaEA2C:
             self.es.episodes_per_iteration + self.a2c.episodes_per_iteration
         )
         self.parallel_episodes = max(self.es.parallel_episodes, self.a2c.parallel_episodes)
+        self.episode_sources = (*self.es.episode_sources, *self.a2c.episode_sources)
 
     def init(self, key: jax.Array) -> VanillaEA2CState:
         learner_key, strategy_key = jax.random.split(key)
@@ -149,6 +150,8 @@ class VanillaEA2C:
             "es/return_mean": es_returns.mean(),
             "es/return_max": es_returns.max(),
             "a2c/return_mean": a2c_metrics["train/return_mean"],
+            "train/return_max/es_candidate": es_returns.max(),
+            "train/return_max/a2c_episode": a2c_metrics["train/return_max"],
             **explore_metrics,
         }
         return VanillaEA2CState(learner, strategy_state, archive), metrics
@@ -276,6 +279,9 @@ class EvolutionaryA2C:
         )
         # Every member's A2C episodes run side by side.
         self.parallel_episodes = config.population_size * config.episodes_per_update
+        self.episode_sources = ("member_training",) + (
+            ("selection_episode",) if self.selection_episodes else ()
+        )
 
     def init(self, key: jax.Array) -> EA2CState:
         parent_key, strategy_key, spawn_key = jax.random.split(key, 3)
@@ -362,6 +368,7 @@ class EvolutionaryA2C:
         steps = train_metrics["train/steps"].sum()
         return_sum = (train_metrics["train/return_mean"] * self.config.episodes_per_update).sum()
         return_max = train_metrics["train/return_max"].max()
+        source_max = {"train/return_max/member_training": return_max}
         selection, descriptors = None, None
         if self.novelty.enabled:
             final_obs = train_metrics["explore/final_obs"]  # [population, update, episode, dim]
@@ -377,6 +384,7 @@ class EvolutionaryA2C:
             steps += extra.lengths.sum()
             return_sum += selection.sum()
             return_max = jnp.maximum(return_max, selection.max())
+            source_max["train/return_max/selection_episode"] = selection.max()
             if self.novelty.enabled:
                 descriptors = extra.final_obs.mean(1)
             if self.config.obs_norm:  # experience too: each member's statistics take it in
@@ -388,6 +396,7 @@ class EvolutionaryA2C:
             "train/return_max": return_max,
             "train/episodes": episodes,
             "train/steps": steps,
+            **source_max,
         }
         return trained, fitness, descriptors, metrics
 

@@ -22,7 +22,7 @@ import numpy as np
 from evoac import networks
 from evoac.envs import EvoacError, episode_returns, get_env_spec, make_env
 from evoac.policy import Policy, TrainedRun, load_policy, load_run
-from evoac.runner import _atomic_write
+from evoac.runner import atomic_write
 
 BACKENDS = ("gymnasium", "gymnax")
 EVAL_FILE = "eval.json"
@@ -178,7 +178,7 @@ def _merge_eval_file(trained: TrainedRun, result: dict) -> None:
         if not isinstance(record, dict):
             record = {}
     record.update({"algo": trained.run.algo, "env": trained.run.env_id, result["backend"]: result})
-    _atomic_write(path, json.dumps(record, indent=2))
+    atomic_write(path, json.dumps(record, indent=2))
 
 
 def format_evaluation(result: dict, max_seed_lines: int = 20) -> str:
@@ -258,7 +258,7 @@ def render_episode(
         loop=0,
     )
     try:
-        _atomic_write(out, buffer.getvalue())
+        atomic_write(out, buffer.getvalue())
     except OSError as err:
         raise EvoacError(f"--out {str(out)!r} is not writable: {err.strerror or err}") from None
     return {

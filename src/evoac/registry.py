@@ -26,6 +26,9 @@ class AlgorithmEntry:
     preset_descriptions: dict[str, str] = field(default_factory=dict)
     generational: bool = False
     """One iteration is one ES generation: curves.csv gets a `generation` column."""
+    candidate_action_field: str | None = None
+    """The boolean config field that makes the episodes which choose between candidates (ES
+    candidates, E-A2C's selection episodes) act greedily; None: every episode samples."""
 
 
 ALGORITHMS: dict[str, AlgorithmEntry] = {}
@@ -70,6 +73,7 @@ register(
 register(
     AlgorithmEntry(
         name="es",
+        candidate_action_field="greedy_actions",
         description="evolution strategy, reward-weighted combination of noises (paper 2.2)",
         config_cls=ESConfig,
         build=ES,
@@ -90,6 +94,7 @@ register(
 register(
     AlgorithmEntry(
         name="es-best",
+        candidate_action_field="greedy_actions",
         description="evolution strategy, best candidate becomes the parent (paper 2.2)",
         config_cls=ESConfig,
         build=ES,
@@ -108,6 +113,7 @@ register(
 register(
     AlgorithmEntry(
         name="vanilla-ea2c",
+        candidate_action_field="greedy_actions",
         description="vanilla E-A2C: one ES update, then one A2C update, each iteration (paper 3.1)",
         config_cls=VanillaEA2CConfig,
         build=VanillaEA2C,
@@ -128,6 +134,7 @@ register(
 register(
     AlgorithmEntry(
         name="ea2c",
+        candidate_action_field="selection_greedy",
         description="evolutionary A2C: a population of A2C learners, best one spawns (paper 3.2)",
         config_cls=EA2CConfig,
         build=EvolutionaryA2C,
@@ -159,6 +166,43 @@ register(
         generational=True,
     )
 )
+
+
+VARIANTS = ("greedy", "sampled")
+"""How the episodes that choose between candidates act: argmax, or sampled like A2C's."""
+
+
+def _candidate_field(algo: str, config: Any) -> str | None:
+    field_name = get_entry(algo).candidate_action_field
+    # E-A2C's selection episodes exist only when members are selected by extra episodes.
+    if field_name == "selection_greedy" and config.selection_metric != "extra":
+        return None
+    return field_name
+
+
+def candidate_actions(algo: str, config: Any) -> str:
+    """The variant `config` of `algo` runs: 'greedy' or 'sampled' (see `VARIANTS`).
+
+    Algorithms with no choosing episodes (A2C; E-A2C selecting by its members' own training
+    episodes) sample everywhere: 'sampled'."""
+    field_name = _candidate_field(algo, config)
+    return "greedy" if field_name and getattr(config, field_name) else "sampled"
+
+
+def variants(algo: str, config: Any) -> tuple[str, ...]:
+    """The variants `config` of `algo` can run: both where a setting picks them, else its own."""
+    return VARIANTS if _candidate_field(algo, config) else (candidate_actions(algo, config),)
+
+
+def variant_overrides(algo: str, config: Any, variant: str) -> dict[str, Any]:
+    """The field override that makes `config` run `variant` (empty if it already does)."""
+    if variant not in variants(algo, config):
+        raise EvoacError(
+            f"variant {variant!r} is not available for {algo} with these settings; "
+            f"available: {', '.join(variants(algo, config))}"
+        )
+    field_name = _candidate_field(algo, config)
+    return {field_name: variant == "greedy"} if field_name else {}
 
 
 def get_entry(algo: str) -> AlgorithmEntry:

@@ -14,142 +14,254 @@ from itertools import combinations
 from pathlib import Path
 from typing import Any
 
-from evoac import analysis, plots
+from evoac import analysis, plots, registry, survival, verdict
 from evoac.analysis import RunResults, load_run
 from evoac.envs import EvoacError, get_env_spec
-from evoac.registry import get_entry
+from evoac.registry import VARIANTS, get_entry
+from evoac.runner import atomic_write, prepare_out_dir
+from evoac.survival import MEASURES, SOLVED_MARKS, UNITS
 
 PAPER_ALGORITHMS = ("a2c", "es", "es-best", "vanilla-ea2c", "ea2c")
 PAPER_FIRST_HIT = {"es": 1160, "a2c": 266, "vanilla-ea2c": 226}
 """Episodes to reach reward 200 on CartPole, mean of 100 runs (paper section 3.1.1)."""
+PAPER_CONVERGED = {"a2c": 75, "es": 150, "vanilla-ea2c": 125}
+"""Epochs (iterations) until the average reward 'reaches 200 consistently' (paper section 4;
+of E-A2C it says only that it is the quickest)."""
 
 TABLE_COLUMNS = (
     "algo",
     "preset",
+    "variant",
     "env",
+    "unit",
     "seeds",
+    "budget",
+    *(
+        f"{measure}_{stat}"
+        for measure in MEASURES
+        for stat in ("km_median", "km_ci95_lo", "km_ci95_hi", "rmst", "rate")
+    ),
+    "first_hit_sources",
+    # Secondary: over the seeds that got there only.
     "first_hit_mean",
     "first_hit_median",
     "first_hit_iqm",
     "first_hit_ci95_lo",
     "first_hit_ci95_hi",
-    "first_hit_rate",
     "solved_mean",
     "solved_ci95_lo",
     "solved_ci95_hi",
-    "solved_rate",
     "iterations_to_first_hit_mean",
     "train_steps_total",
     "wall_time_s",
     "paper_first_hit",
+    "paper_converged_iteration",
 )
 
 DEFINITIONS = (
-    "First hit: cumulative training episodes at the end of the iteration in which a training "
-    "episode first returned at least the threshold (the paper's measure). Solved: cumulative "
-    "training episodes when the current policy's evaluation on 100 episodes first averaged at "
-    "least the solve score (on MountainCar-v0 confirmed by 500 fresh episodes). Training "
-    "episodes are every episode an algorithm ran to decide an update, ES population "
-    "evaluations and E-A2C member training included; evaluation "
-    "episodes are not charged. Means, medians, IQMs and 95% percentile-bootstrap CIs are over "
-    "the seeds that reached the criterion; the rate says how many did. Paper figures are "
-    "means over 100 runs on CartPole (a dash: the paper gives none)."
+    "First hit: the end of the iteration in which a training episode first returned at least "
+    "the threshold (the paper's measure). Solved: the current policy's evaluation on 100 "
+    "greedy episodes first averaged at least the solve score (on MountainCar-v0 confirmed by "
+    "500 fresh episodes). Training episodes are every episode an algorithm ran to decide an "
+    "update, ES population evaluations and E-A2C member training included; evaluation "
+    "episodes are not charged. An iteration is one A2C update, one ES generation, one Vanilla "
+    "E-A2C round (ES generation + A2C update) or one E-A2C generation. Every algorithm is "
+    "evaluated after every iteration; in episodes, solved is read at the same marks for all, "
+    f"every {SOLVED_MARKS} training episodes (the first mark by which an evaluation passed), "
+    "in iterations and steps at the iteration itself. Every seed counts: a seed that did not "
+    "get there is right-censored where it stopped training (the budget unless it diverged); "
+    "KM is the Kaplan-Meier median with its 95% CI ('>B': not reached within the budget B), "
+    "RMST the restricted mean up to the budget. Variant: how ES candidates and E-A2C's "
+    "selection episodes act (greedy: argmax; sampled: drawn from the policy, as A2C's "
+    "episodes always are). Paper: episodes to first hit, mean of 100 runs (section 3.1.1), "
+    "and epochs to convergence read off its figures (section 4); a dash: it gives none."
 )
 
 
-def table_row(run: RunResults) -> dict[str, Any]:
+def _km_row(run: RunResults, unit: str) -> dict[str, Any]:
+    row: dict[str, Any] = {}
+    for measure in MEASURES:
+        t = survival.times(run, measure, unit)
+        km = analysis.km_summary(t.events, t.censored_at, tau=t.budget)
+        finishers = analysis.describe(t.events)
+        row |= {
+            "budget": t.budget,
+            f"{measure}_km_median": km["median"],
+            f"{measure}_km_ci95_lo": km["ci95"][0],
+            f"{measure}_km_ci95_hi": km["ci95"][1],
+            f"{measure}_rmst": km["rmst"],
+            f"{measure}_rate": km["rate"],
+            f"{measure}_mean": finishers["mean"],
+            f"{measure}_median": finishers["median"],
+            f"{measure}_iqm": finishers["iqm"],
+            f"{measure}_ci95_lo": finishers["ci95"][0],
+            f"{measure}_ci95_hi": finishers["ci95"][1],
+        }
+    return row
+
+
+def table_rows(run: RunResults) -> list[dict[str, Any]]:
+    """One row per unit (`survival.UNITS`) for a run."""
     agg = run.summary["aggregate"]
-    hit, solved = agg["first_hit_episodes"], agg["solved_episodes"]
     env = run.summary["env"]
-    paper = PAPER_FIRST_HIT.get(run.algo) if env.startswith("CartPole") else None
-    return {
+    cartpole = env.startswith("CartPole")
+    shares = survival.source_shares(run)
+    base = {
         "algo": run.algo,
         "preset": run.summary.get("preset", ""),
+        "variant": run.summary.get("variant", ""),
         "env": env,
         "seeds": len(run.summary["seeds"]),
-        "first_hit_mean": hit["mean"],
-        "first_hit_median": hit["median"],
-        "first_hit_iqm": hit["iqm"],
-        "first_hit_ci95_lo": hit["ci95"][0],
-        "first_hit_ci95_hi": hit["ci95"][1],
-        "first_hit_rate": agg["first_hit_rate"],
-        "solved_mean": solved["mean"],
-        "solved_ci95_lo": solved["ci95"][0],
-        "solved_ci95_hi": solved["ci95"][1],
-        "solved_rate": agg["solved_rate"],
+        "first_hit_sources": "; ".join(f"{s} {v:.0%}" for s, v in shares.items()),
         "iterations_to_first_hit_mean": agg["first_hit_iteration"]["mean"],
         "train_steps_total": run.summary["train_steps_total"],
         "wall_time_s": run.summary["wall_time_s"],
-        "paper_first_hit": paper,
     }
+    rows = []
+    for unit in UNITS:
+        paper_hit = PAPER_FIRST_HIT.get(run.algo) if cartpole and unit == "episodes" else None
+        converged = PAPER_CONVERGED.get(run.algo) if cartpole and unit == "iterations" else None
+        rows.append(
+            base
+            | {"unit": unit}
+            | _km_row(run, unit)
+            | {"paper_first_hit": paper_hit, "paper_converged_iteration": converged}
+        )
+    return rows
 
 
 def _num(value: Any, digits: int = 0) -> str:
     if value is None:
         return "–"
     if isinstance(value, float):
-        return f"{value:.{digits}f}"
+        return f"{value:,.{digits}f}"
     return str(value)
 
 
-def _ci(lo: Any, hi: Any) -> str:
-    return "–" if lo is None else f"[{lo:.0f}, {hi:.0f}]"
+def _km(row: dict, measure: str, digits: int = 0) -> str:
+    """'median [lo, hi]' with '>B' for what was not reached within the budget B."""
+    budget = f">{row['budget']:,.0f}"
+
+    def fmt(value: Any) -> str:
+        return budget if value is None else f"{value:,.{digits}f}"
+
+    median = row[f"{measure}_km_median"]
+    lo, hi = row[f"{measure}_km_ci95_lo"], row[f"{measure}_km_ci95_hi"]
+    return f"{fmt(median)} [{fmt(lo)}, {fmt(hi)}]"
+
+
+def _paper(episodes: dict, iterations: dict) -> str:
+    hit, converged = episodes["paper_first_hit"], iterations["paper_converged_iteration"]
+    if hit is None and converged is None:
+        return "–"
+    return f"{_num(hit)} eps; ~{_num(converged)} it." if converged else f"{_num(hit)} eps"
 
 
 def table_markdown(rows: Sequence[dict]) -> str:
-    header = (
-        "| algo | preset | seeds | first hit: mean | median | IQM | 95% CI | hit rate | "
-        "solved: mean | 95% CI | solved rate | iterations to hit | env steps | wall s | paper |\n"
-        "|---|---|---:|---:|---:|---:|---|---:|---:|---|---:|---:|---:|---:|---:|\n"
-    )
-    lines = [
-        f"| {r['algo']} | {r['preset']} | {r['seeds']} | {_num(r['first_hit_mean'])} | "
-        f"{_num(r['first_hit_median'])} | {_num(r['first_hit_iqm'])} | "
-        f"{_ci(r['first_hit_ci95_lo'], r['first_hit_ci95_hi'])} | {r['first_hit_rate']:.0%} | "
-        f"{_num(r['solved_mean'])} | {_ci(r['solved_ci95_lo'], r['solved_ci95_hi'])} | "
-        f"{r['solved_rate']:.0%} | {_num(r['iterations_to_first_hit_mean'], 1)} | "
-        f"{r['train_steps_total']:,} | {_num(r['wall_time_s'], 1)} | {_num(r['paper_first_hit'])} |"
-        for r in rows
+    """Episodes and iterations side by side, then restricted means, steps and finishers."""
+    by_run: dict[tuple, dict[str, dict]] = {}
+    for r in rows:
+        by_run.setdefault((r["algo"], r["preset"], r["variant"]), {})[r["unit"]] = r
+    main = [
+        "| algo | preset | variant | seeds | first hit: episodes, KM median [95% CI] | "
+        "iterations | hit rate | solved: episodes | iterations | solved rate | "
+        "first hits from | paper |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
-    return header + "\n".join(lines) + "\n"
+    extra = [
+        "| algo | preset | variant | budget: episodes | iterations | first hit: RMST episodes | "
+        "RMST iterations | KM steps | solved: RMST episodes | RMST iterations | KM steps | "
+        "finishers only: first hit mean episodes | solved mean episodes |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for (algo, preset, variant), units in by_run.items():
+        e, i, s = units["episodes"], units["iterations"], units["steps"]
+        main.append(
+            f"| {algo} | {preset} | {variant} | {e['seeds']} | {_km(e, 'first_hit')} | "
+            f"{_km(i, 'first_hit')} | {e['first_hit_rate']:.0%} | {_km(e, 'solved')} | "
+            f"{_km(i, 'solved')} | {e['solved_rate']:.0%} | {e['first_hit_sources'] or '–'} | "
+            f"{_paper(e, i)} |"
+        )
+        extra.append(
+            f"| {algo} | {preset} | {variant} | {e['budget']:,.0f} | {i['budget']:,.0f} | "
+            f"{_num(e['first_hit_rmst'])} | {_num(i['first_hit_rmst'], 1)} | "
+            f"{_num(s['first_hit_km_median'])} | {_num(e['solved_rmst'])} | "
+            f"{_num(i['solved_rmst'], 1)} | {_num(s['solved_km_median'])} | "
+            f"{_num(e['first_hit_mean'])} | {_num(e['solved_mean'])} |"
+        )
+    return "\n".join(main) + "\n\n" + "\n".join(extra) + "\n"
 
 
 def comparisons(runs: Sequence[RunResults]) -> list[dict[str, Any]]:
-    """Every pair of runs, on first-hit and solved episodes (fewer is better; never = worst)."""
+    """Every pair of runs, on first hit and solved, in every unit (fewer is better).
+
+    Both runs are censored at the smaller of their budgets in that unit, so a seed that got
+    there only beyond the other run's budget counts as not getting there, like the other's.
+    """
     results = []
     for a, b in combinations(runs, 2):
-        for measure, key in (("first_hit", "first_hit_episodes"), ("solved", "solved_episodes")):
-            x = [p[key] for p in a.summary["per_seed"]]
-            y = [p[key] for p in b.summary["per_seed"]]
-            stat = analysis.probability_of_improvement(x, y)
-            results.append(
-                {
-                    "measure": measure,
-                    "a": a.algo,
-                    "b": b.algo,
-                    "p_a_fewer_episodes": stat["p_improvement"],
-                    "ci95_lo": stat["ci95"][0],
-                    "ci95_hi": stat["ci95"][1],
-                    "mannwhitney_p": stat["p_value"],
-                }
-            )
+        for unit in UNITS:
+            for measure in MEASURES:
+                x, y = survival.times(a, measure, unit), survival.times(b, measure, unit)
+                budget = min(x.budget, y.budget)
+                stat = analysis.probability_of_improvement(x.events, y.events, budget=budget)
+                results.append(
+                    {
+                        "measure": measure,
+                        "unit": unit,
+                        "a": plots.run_label(a),
+                        "b": plots.run_label(b),
+                        "budget": budget,
+                        "p_a_fewer_episodes": stat["p_improvement"],
+                        "ci95_lo": stat["ci95"][0],
+                        "ci95_hi": stat["ci95"][1],
+                        "mannwhitney_p": stat["p_value"],
+                    }
+                )
     return results
+
+
+COMPARISON_COLUMNS = (
+    "measure",
+    "unit",
+    "a",
+    "b",
+    "budget",
+    "p_a_fewer_episodes",
+    "ci95_lo",
+    "ci95_hi",
+    "mannwhitney_p",
+)
+
+
+def _p_cell(r: dict) -> str:
+    if r["p_a_fewer_episodes"] is None:
+        return "–"
+    return (
+        f"{r['p_a_fewer_episodes']:.2f} [{r['ci95_lo']:.2f}, {r['ci95_hi']:.2f}], "
+        f"p={r['mannwhitney_p']:.2g}"
+    )
 
 
 def comparisons_markdown(rows: Sequence[dict]) -> str:
     out = [
-        "P(A < B): probability that a seed of A needs fewer training episodes than a seed of B "
-        "(ties count half; a seed that never got there counts as worst), with its 95% bootstrap "
-        "CI and the two-sided Mann-Whitney U p-value. Above 0.5 with a CI clear of 0.5: A is "
-        "faster.\n",
-        "| measure | A | B | P(A < B) | 95% CI | p-value |",
-        "|---|---|---|---:|---|---:|",
+        "P(A < B): probability that a seed of A needs less (training episodes, iterations or "
+        "env steps) than a seed of B to get there, ties counting half, with its 95% bootstrap "
+        "CI and the two-sided Mann-Whitney U p-value. Both are censored at the smaller of their "
+        "two budgets in that unit: a seed that did not get there within it counts as worst. "
+        "Above 0.5 with a CI clear of 0.5: A is faster.\n",
+        "| measure | A | B | episodes: P(A < B) [95% CI], p | iterations | env steps |",
+        "|---|---|---|---|---|---|",
     ]
+    cells: dict[tuple, dict[str, dict]] = {}
     for r in rows:
-        ci = "–" if r["ci95_lo"] is None else f"[{r['ci95_lo']:.2f}, {r['ci95_hi']:.2f}]"
-        p = "–" if r["p_a_fewer_episodes"] is None else f"{r['p_a_fewer_episodes']:.2f}"
-        pv = "–" if r["mannwhitney_p"] is None else f"{r['mannwhitney_p']:.2g}"
-        out.append(f"| {r['measure']} | {r['a']} | {r['b']} | {p} | {ci} | {pv} |")
+        cells.setdefault((r["measure"], r["a"], r["b"]), {})[r["unit"]] = r
+    for (measure, a, b), by_unit in cells.items():
+        out.append(
+            f"| {measure} | {a} | {b} | "
+            + " | ".join(_p_cell(by_unit[u]) if u in by_unit else "–" for u in UNITS)
+            + " |"
+        )
     return "\n".join(out) + "\n"
 
 
@@ -162,16 +274,36 @@ def _csv(rows: Sequence[dict], columns: Sequence[str]) -> str:
     return buffer.getvalue()
 
 
-def report(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Path]:
-    """Write tables, comparisons and figures for finished runs into `out`; return the paths."""
-    from evoac.runner import _atomic_write, prepare_out_dir
+def survival_series(runs: Sequence[RunResults], unit: str) -> list[plots.SurvivalSeries]:
+    series = []
+    for run in runs:
+        curves = {}
+        for measure in MEASURES:
+            t = survival.times(run, measure, unit)
+            curves[measure] = analysis.km_curve(t.events, t.censored_at)
+        series.append(
+            plots.SurvivalSeries(
+                label=plots.run_label(run),
+                algo=run.algo,
+                variant=run.summary.get("variant", ""),
+                preset=run.summary.get("preset", ""),
+                first_hit=curves["first_hit"],
+                solved=curves["solved"],
+                seeds=len(run.summary["seeds"]),
+            )
+        )
+    return series
 
+
+def report(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Path]:
+    """Write tables, comparisons, the verdict and figures for finished runs into `out`;
+    return the paths. Reads results files only."""
     runs = [load_run(d) for d in run_dirs]
     if not runs:
         raise EvoacError("no run directories given")
     out = prepare_out_dir(Path(out))
     fig_dir = prepare_out_dir(out / "figures")
-    rows = [table_row(r) for r in runs]
+    rows = [row for run in runs for row in table_rows(run)]
     presets = sorted({r["preset"] for r in rows})
     env = rows[0]["env"]
     title = f"# evoac reproduce: {env}, preset(s) {', '.join(presets)}\n\n"
@@ -180,34 +312,49 @@ def report(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Path]:
         "table.csv": out / "table.csv",
         "comparisons.md": out / "comparisons.md",
         "comparisons.csv": out / "comparisons.csv",
+        "verdict.md": out / "verdict.md",
+        "verdict.csv": out / "verdict.csv",
     }
-    _atomic_write(paths["table.md"], title + table_markdown(rows) + "\n" + DEFINITIONS + "\n")
-    _atomic_write(paths["table.csv"], _csv(rows, TABLE_COLUMNS))
+    atomic_write(paths["table.md"], title + table_markdown(rows) + "\n" + DEFINITIONS + "\n")
+    atomic_write(paths["table.csv"], _csv(rows, TABLE_COLUMNS))
+    judged = verdict.judge(runs)
+    verdict_md = verdict.markdown(judged, len(runs[0].summary["seeds"]))
     pairs = comparisons(runs)
-    _atomic_write(paths["comparisons.md"], comparisons_markdown(pairs))
-    _atomic_write(
-        paths["comparisons.csv"],
-        _csv(
-            pairs,
-            ("measure", "a", "b", "p_a_fewer_episodes", "ci95_lo", "ci95_hi", "mannwhitney_p"),
-        ),
-    )
+    atomic_write(paths["comparisons.md"], comparisons_markdown(pairs) + "\n" + verdict_md)
+    atomic_write(paths["comparisons.csv"], _csv(pairs, COMPARISON_COLUMNS))
+    atomic_write(paths["verdict.md"], verdict_md)
+    atomic_write(paths["verdict.csv"], _csv(judged, verdict.COLUMNS))
     for run in runs:
         tag = f"{run.algo}-{run.summary.get('preset', '')}"
-        paths[f"{tag}-episodes"] = plots.learning_curve(
-            run, fig_dir / f"{tag}-episodes.png", "episodes"
-        )
-        paths[f"{tag}-iterations"] = plots.learning_curve(
-            run, fig_dir / f"{tag}-iterations.png", "iterations"
-        )
-    paths["comparison"] = plots.comparison(runs, fig_dir / "comparison.png")
+        if run.summary.get("variant"):
+            tag += f"-{run.summary['variant']}"
+        for x in ("episodes", "iterations"):
+            path = fig_dir / f"{tag}-{x}.png"
+            paths[f"{tag}-{x}"] = plots.learning_curve(run, path, x)
+    paths["comparison"] = plots.comparison(runs, fig_dir / "comparison.png", log_x=True)
+    paths["comparison-iterations"] = plots.comparison(
+        runs, fig_dir / "comparison-iterations.png", "iterations"
+    )
     paths["first_hit"] = plots.first_hit_distribution(runs, fig_dir / "first-hit-distribution.png")
+    for unit, log_x in (("episodes", True), ("iterations", True)):
+        name = f"survival-{unit}"
+        paths[name] = plots.survival(
+            survival_series(runs, unit),
+            fig_dir / f"{name}.png",
+            f"training {unit}" if unit == "episodes" else unit,
+            log_x=log_x,
+            title=env,
+        )
     return paths
 
 
 DEFAULT_PRESETS = {"MountainCar-v0": "paper,mountaincar"}
 """What `reproduce` runs without `preset`, per environment (else `paper`): on MountainCar the
 paper's settings, which fail as the paper says, beside the exploration presets."""
+DEFAULT_BUDGETS = {"CartPole-v0": 10_000, "MountainCar-v0": 5_000}
+"""The training-episode budget every algorithm of a `reproduce` shares, per environment (else
+10,000): enough for the slowest method's seeds to mostly get there."""
+DEFAULT_BUDGET = 10_000
 
 
 def reproduce(
@@ -217,27 +364,42 @@ def reproduce(
     preset: str | None = None,
     algorithms: Sequence[str] = PAPER_ALGORITHMS,
     max_episodes: int | None = None,
-    early_stop: bool = False,
+    early_stop: bool = True,
     progress: bool = True,
     overwrite: bool = False,
+    variants: Sequence[str] = VARIANTS,
 ) -> dict[str, Path]:
     """Train every algorithm with `preset` on `env_id`, then `report` into `out`.
 
     `preset` may list several, comma-separated (default: `DEFAULT_PRESETS` of the env, else
-    `paper`); each algorithm runs each listed preset it has. Each run lands in
-    `out/runs/ALGO-PRESET`. An algorithm with none of the listed presets runs its `paper`
-    preset (so `--preset mountaincar` puts the exploration presets beside the paper's
-    baselines; the table's preset column says which ran); a preset no algorithm has is an
-    error. `early_stop` is off by default so that every seed's learning curve covers the
-    whole budget (first hit and solved do not depend on it).
+    `paper`); each algorithm runs each listed preset it has. An algorithm with none of the
+    listed presets runs its `paper` preset (so `--preset mountaincar` puts the exploration
+    presets beside the paper's baselines; the table's preset column says which ran); a preset
+    no algorithm has is an error. Each preset runs in each of `variants` it can run (greedy
+    or sampled candidate actions, `registry.variants`; A2C has one), in
+    `out/runs/ALGO-PRESET-VARIANT`.
+
+    Every run gets the same training-episode budget (`max_episodes`, default
+    `DEFAULT_BUDGETS`) and is evaluated after every iteration, so that first hit and solved
+    are measured alike in episodes and in iterations. With `early_stop` (default) a seed stops
+    once it has hit and solved, which keeps A2C's per-iteration evaluations affordable; first
+    hit and solved do not depend on it, and figures show how many seeds remain.
     A run already in `out` with the same settings is reused (finished) or resumed (killed);
-    `overwrite` retrains it. While one algorithm trains, the next one's program compiles in a
+    `overwrite` retrains it. While one run trains, the next one's program compiles in a
     background thread (`evoac.runner.compile_ahead`; its summary's `compiled_ahead_s`).
     """
     from evoac.registry import build_config
-    from evoac.runner import RunConfig, compile_ahead, make_progress, prepare_out_dir, train
+    from evoac.runner import RunConfig, compile_ahead, make_progress, train
 
     get_env_spec(env_id)
+    for variant in variants:
+        if variant not in VARIANTS:
+            raise EvoacError(
+                f"--variants {variant!r} is not allowed; expected greedy, sampled or both"
+            )
+    if not variants:
+        raise EvoacError("--variants is empty; expected greedy, sampled or both")
+    budget = max_episodes or DEFAULT_BUDGETS.get(env_id, DEFAULT_BUDGET)
     preset = preset or DEFAULT_PRESETS.get(env_id, "paper")
     wanted = [name.strip() for name in preset.split(",") if name.strip()]
     entries = [get_entry(a) for a in algorithms]
@@ -248,40 +410,42 @@ def reproduce(
                 f"preset {name!r} is not defined for any of {', '.join(algorithms)}; "
                 f"presets: {', '.join(known)}"
             )
-    jobs = []  # (entry, preset name)
+    jobs = []  # (RunConfig, algorithm config, run directory)
+    out = Path(out)
     for entry in entries:
-        own = [name for name in wanted if name in entry.presets] or ["paper"]
-        jobs += [(entry, name) for name in own]
-    out = prepare_out_dir(Path(out))
-    runs_dir = prepare_out_dir(out / "runs")
-    run_dirs = []
+        for name in [name for name in wanted if name in entry.presets] or ["paper"]:
+            base = build_config(entry.name, name)
+            own = registry.variants(entry.name, base)
+            for variant in [v for v in variants if v in own] or own[:1]:
+                overrides = registry.variant_overrides(entry.name, base, variant)
+                run = RunConfig(
+                    algo=entry.name,
+                    env_id=env_id,
+                    preset=name,
+                    num_seeds=num_seeds,
+                    max_episodes=budget,
+                    eval_every=1,  # after every iteration
+                    early_stop=early_stop,
+                )
+                config = build_config(entry.name, name, overrides)
+                jobs.append((run, config, out / "runs" / f"{entry.name}-{name}-{variant}"))
+    out = prepare_out_dir(out)
+    prepare_out_dir(out / "runs")
     bar = make_progress() if progress else None
     if bar is not None:
         bar.start()
-        overall = bar.add_task(f"reproduce {env_id}", total=len(jobs), stats=f"preset {preset}")
-
-    def job_run(entry: Any, name: str) -> tuple[RunConfig, Any, Path]:
-        run = RunConfig(
-            algo=entry.name,
-            env_id=env_id,
-            preset=name,
-            num_seeds=num_seeds,
-            max_episodes=max_episodes or entry.default_max_episodes,
-            early_stop=early_stop,
-        )
-        return run, build_config(entry.name, name), runs_dir / f"{entry.name}-{name}"
-
+        stats = f"preset {preset}, budget {budget:,} episodes"
+        overall = bar.add_task(f"reproduce {env_id}", total=len(jobs), stats=stats)
     try:
         ahead = None
-        for i, (entry, name) in enumerate(jobs):
-            run, config, run_dir = job_run(entry, name)
+        for i, (run, config, run_dir) in enumerate(jobs):
             if ahead is not None:
                 ahead.join()  # compiled now, and not twice
                 ahead = None
             if i + 1 < len(jobs):
-                # The next algorithm compiles (one core) while this one trains; a run that is
+                # The next run compiles (one core) while this one trains; a run that is
                 # already there may be finished and need no program.
-                next_run, next_config, next_dir = job_run(*jobs[i + 1])
+                next_run, next_config, next_dir = jobs[i + 1]
                 if overwrite or not next_dir.exists():
                     ahead = compile_ahead(next_run, next_config)
             train(
@@ -292,12 +456,12 @@ def reproduce(
                 overwrite=overwrite,
                 resume=not overwrite,
             )
-            run_dirs.append(run_dir)
             if bar is not None:
                 bar.advance(overall)
     finally:
         if bar is not None:
             bar.stop()
+    run_dirs = [run_dir for _, _, run_dir in jobs]
     paths = report(run_dirs, out)
     _write_manifest(out, env_id, preset, num_seeds, run_dirs)
     return paths
@@ -306,12 +470,10 @@ def reproduce(
 def _write_manifest(
     out: Path, env_id: str, preset: str, num_seeds: int, run_dirs: list[Path]
 ) -> None:
-    from evoac.runner import _atomic_write
-
     manifest = {
         "env": env_id,
         "preset": preset,
         "seeds": num_seeds,
         "runs": [str(p.relative_to(out)) for p in run_dirs],
     }
-    _atomic_write(out / "reproduce.json", json.dumps(manifest, indent=2))
+    atomic_write(out / "reproduce.json", json.dumps(manifest, indent=2))

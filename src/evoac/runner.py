@@ -50,7 +50,7 @@ from jax.sharding import PartitionSpec as P
 from evoac import analysis, networks
 from evoac.config import from_dict, option, to_dict, validate
 from evoac.envs import EnvSpec, EvoacError, episode_returns, make_env
-from evoac.registry import build_config, get_entry
+from evoac.registry import build_config, candidate_actions, get_entry, variants
 
 
 @dataclass(frozen=True)
@@ -240,6 +240,9 @@ class Trainer:
                 f"({per_iteration} episodes); use at least {per_iteration}"
             )
         self.episodes_per_iteration = per_iteration
+        # The kinds of training episode an iteration runs (first hits are traced to them); with
+        # more than one, `step` reports each kind's best return as `train/return_max/KIND`.
+        self.episode_sources = tuple(getattr(self.algorithm, "episode_sources", ("training",)))
         self.confirm_episodes = (
             self.spec.confirm_episodes if run.confirm_episodes < 0 else run.confirm_episodes
         )
@@ -314,6 +317,10 @@ class Trainer:
         diverging = active & ~finite
         episodes = jnp.where(active, metrics["train/episodes"], 0)
         steps = jnp.where(active, metrics["train/steps"], 0)
+        hit_sources = sum(  # bit i: a training episode of kind `episode_sources[i]` hit
+            (self._source_max(metrics, source) >= self.spec.threshold).astype(jnp.int32) << i
+            for i, source in enumerate(self.episode_sources)
+        )
         carry = carry.replace(
             algo_state=algo_state,
             iteration=carry.iteration + active,
@@ -330,8 +337,17 @@ class Trainer:
             "train_steps": carry.train_steps,
             "return_mean": metrics["train/return_mean"],
             "return_max": metrics["train/return_max"],
+            "iteration_episodes": episodes,
+            "iteration_steps": steps,
+            "hit_sources": jnp.where(active, hit_sources, 0),
         }
         return carry, record
+
+    def _source_max(self, metrics: dict, source: str) -> jax.Array:
+        """The best return of this iteration's training episodes of kind `source`."""
+        if len(self.episode_sources) == 1:
+            return metrics["train/return_max"]
+        return metrics[f"train/return_max/{source}"]
 
     def evaluate(self, actor_params: Any, key: jax.Array, episodes: int | None = None) -> jax.Array:
         """Mean return of the current policy over `episodes` (default `eval_episodes`)."""
@@ -545,10 +561,16 @@ def compile_ahead(run: RunConfig, algo_config: Any) -> threading.Thread:
     return thread
 
 
-_INT_COLUMNS = ("seed", "iteration", "train_episodes", "train_steps")
+_CURVE_INTS = ("seed", "iteration", "train_episodes", "train_steps")
 _FLOAT_COLUMNS = ("return_mean", "return_max", "eval_return_mean", "confirm_return_mean")
-ROW_COLUMNS = _INT_COLUMNS + _FLOAT_COLUMNS
-"""One row per seed per training iteration; NaN where a row has no evaluation (confirmation)."""
+CURVE_COLUMNS = _CURVE_INTS + _FLOAT_COLUMNS
+"""The columns of curves.csv: one row per seed per training iteration; NaN where a row has no
+evaluation (confirmation)."""
+_DETAIL_COLUMNS = ("iteration_episodes", "iteration_steps", "hit_sources")
+"""In the history (and checkpoint) only: what the iteration spent, and the bit mask of the
+episode kinds (`Trainer.episode_sources`) that reached the first-hit threshold in it."""
+_INT_COLUMNS = _CURVE_INTS + _DETAIL_COLUMNS
+ROW_COLUMNS = CURVE_COLUMNS + _DETAIL_COLUMNS
 
 
 def _empty_columns() -> dict[str, np.ndarray]:
@@ -569,10 +591,21 @@ class History:
     columns: dict[str, np.ndarray] = dataclasses.field(default_factory=_empty_columns)
     first_hit: dict[int, int | None] = dataclasses.field(default_factory=dict)
     first_hit_iteration: dict[int, int | None] = dataclasses.field(default_factory=dict)
+    first_hit_detail: dict[int, dict] = dataclasses.field(default_factory=dict)
+    """Steps, lower bounds (the counts before the hit's iteration, plus one) and source."""
     solved: dict[int, int | None] = dataclasses.field(default_factory=dict)
+    solved_detail: dict[int, dict] = dataclasses.field(default_factory=dict)
+    """Iteration and steps at the solve."""
     final_eval: dict[int, float | None] = dataclasses.field(default_factory=dict)
 
-    PER_SEED = ("first_hit", "first_hit_iteration", "solved", "final_eval")
+    PER_SEED = (
+        "first_hit",
+        "first_hit_iteration",
+        "first_hit_detail",
+        "solved",
+        "solved_detail",
+        "final_eval",
+    )
 
     @classmethod
     def from_rows(cls, rows: list[dict]) -> History:
@@ -589,8 +622,12 @@ class History:
     def __len__(self) -> int:
         return len(self.columns["seed"])
 
-    def add_chunk(self, seeds: list[int], out: dict, threshold: float) -> None:
-        """Append the records of one chunk (arrays `[blocks, seeds, iterations per block]`)."""
+    def add_chunk(
+        self, seeds: list[int], out: dict, threshold: float, sources: tuple[str, ...] = ()
+    ) -> None:
+        """Append the records of one chunk (arrays `[blocks, seeds, iterations per block]`).
+
+        `sources` names the bits of the `hit_sources` records (`Trainer.episode_sources`)."""
         its = {name: np.asarray(value) for name, value in out["iterations"].items()}
         active = its["active"]
         blocks, num_seeds, per_block = active.shape
@@ -618,8 +655,16 @@ class History:
         hit_seeds, first = np.unique(new["seed"][hit_rows], return_index=True)
         for seed, row in zip(hit_seeds.tolist(), hit_rows[first].tolist(), strict=True):
             if self.first_hit.get(seed) is None:
-                self.first_hit[seed] = int(new["train_episodes"][row])
+                episodes, steps = int(new["train_episodes"][row]), int(new["train_steps"][row])
+                self.first_hit[seed] = episodes
                 self.first_hit_iteration[seed] = int(new["iteration"][row])
+                mask = int(new["hit_sources"][row])
+                self.first_hit_detail[seed] = {
+                    "steps": steps,
+                    "episodes_lower": episodes - int(new["iteration_episodes"][row]) + 1,
+                    "steps_lower": steps - int(new["iteration_steps"][row]) + 1,
+                    "source": "+".join(s for i, s in enumerate(sources) if mask >> i & 1),
+                }
         eval_rows = np.flatnonzero(~np.isnan(new["eval_return_mean"]))[::-1]
         eval_seeds, latest = np.unique(new["seed"][eval_rows], return_index=True)
         for seed, row in zip(eval_seeds.tolist(), eval_rows[latest].tolist(), strict=True):
@@ -641,6 +686,10 @@ class History:
         rows = np.flatnonzero(passed)
         if rows.size:
             self.solved[seed] = int(c["train_episodes"][rows[0]])
+            self.solved_detail[seed] = {
+                "iteration": int(c["iteration"][rows[0]]),
+                "steps": int(c["train_steps"][rows[0]]),
+            }
 
     def latest(self, count: int) -> dict[int, dict[str, float]]:
         """Each seed's most recent row among the last `count` rows (for the progress bar)."""
@@ -653,7 +702,7 @@ class History:
         }
 
 
-def _atomic_write(path: Path, data: bytes | str) -> None:
+def atomic_write(path: Path, data: bytes | str) -> None:
     """Write to a temporary file in the same directory, then rename over `path`."""
     mode = "wb" if isinstance(data, bytes) else "w"
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -680,9 +729,6 @@ def versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             found[package] = "unknown"
     return found
-
-
-CURVE_COLUMNS = ROW_COLUMNS
 
 
 def curves_csv(history: History, generational: bool = False) -> str:
@@ -739,12 +785,20 @@ def build_summary(
             status = "solved"
         else:
             status = "budget"
+        hit = history.first_hit_detail.get(seed, {})
+        solve = history.solved_detail.get(seed, {})
         per_seed.append(
             {
                 "seed": seed,
                 "first_hit_episodes": history.first_hit.get(seed),
                 "first_hit_iteration": history.first_hit_iteration.get(seed),
+                "first_hit_steps": hit.get("steps"),
+                "first_hit_episodes_lower": hit.get("episodes_lower"),
+                "first_hit_steps_lower": hit.get("steps_lower"),
+                "first_hit_source": hit.get("source"),
                 "solved_episodes": history.solved.get(seed),
+                "solved_iteration": solve.get("iteration"),
+                "solved_steps": solve.get("steps"),
                 "final_eval_return": history.final_eval.get(seed),
                 "train_episodes": int(host.train_episodes[s]),
                 "train_steps": int(host.train_steps[s]),
@@ -762,11 +816,15 @@ def build_summary(
         "algo": trainer.run.algo,
         "env": trainer.run.env_id,
         "preset": trainer.run.preset,
+        "variant": candidate_actions(trainer.run.algo, trainer.algo_config),
+        "variants": list(variants(trainer.run.algo, trainer.algo_config)),
         "seeds": trainer.seeds,
         "threshold": spec.threshold,
         "solve_score": spec.solve_score,
         "max_episodes": trainer.run.max_episodes,
         "episodes_per_iteration": trainer.episodes_per_iteration,
+        "iterations_per_evaluation": trainer.iterations_per_block,
+        "episode_sources": list(trainer.episode_sources),
         "per_seed": per_seed,
         "aggregate": {
             "first_hit_episodes": analysis.describe(first_hits),
@@ -793,9 +851,9 @@ def save_results(
     out: Path, trainer: Trainer, carries: SeedCarry, history: History, summary: dict
 ) -> None:
     policy = jax.vmap(trainer.algorithm.policy_params)(carries.algo_state)
-    _atomic_write(out / "policy_params.msgpack", serialization.to_bytes(jax.device_get(policy)))
-    _atomic_write(out / "curves.csv", curves_csv(history, trainer.entry.generational))
-    _atomic_write(out / "summary.json", json.dumps(summary, indent=2))
+    atomic_write(out / "policy_params.msgpack", serialization.to_bytes(jax.device_get(policy)))
+    atomic_write(out / "curves.csv", curves_csv(history, trainer.entry.generational))
+    atomic_write(out / "summary.json", json.dumps(summary, indent=2))
 
 
 # ---- checkpoint and resume ---------------------------------------------------------------
@@ -808,7 +866,7 @@ def save_results(
 # `fold_in(train_key, iteration)`, block keys `fold_in(eval_key, block)`).
 
 CHECKPOINT_FILE = "checkpoint.msgpack"
-CHECKPOINT_FORMAT = "evoac-checkpoint/2"
+CHECKPOINT_FORMAT = "evoac-checkpoint/3"
 RUN_FILES = (
     "summary.json",  # first: removing it first means a half-removed run never looks finished
     "config.json",
@@ -832,7 +890,7 @@ def _existing_run_files(out: Path) -> list[str]:
 
 
 def _remove_stale_temps(out: Path) -> None:
-    """Temporary files of `_atomic_write` that a kill left behind."""
+    """Temporary files of `atomic_write` that a kill left behind."""
     for name in RUN_FILES:
         for tmp in out.glob(f".{name}.*.tmp"):
             tmp.unlink(missing_ok=True)
@@ -1006,7 +1064,7 @@ def save_checkpoint(
         "history": json.dumps({name: getattr(history, name) for name in History.PER_SEED}),
         "history_columns": history.columns,
     }
-    _atomic_write(out / CHECKPOINT_FILE, serialization.msgpack_serialize(payload))
+    atomic_write(out / CHECKPOINT_FILE, serialization.msgpack_serialize(payload))
 
 
 @dataclass
@@ -1128,7 +1186,7 @@ def run_trainer(
         for name in _existing_run_files(out):  # --overwrite: the old run's files, only those
             (out / name).unlink(missing_ok=True)
         _remove_stale_temps(out)
-        _atomic_write(out / "config.json", json.dumps(record, indent=2))
+        atomic_write(out / "config.json", json.dumps(record, indent=2))
         return _execute(trainer, out, record, progress, start)
 
 
@@ -1186,7 +1244,9 @@ def _execute(
             bar.update(trainer, carries, history)
 
         def record(out_chunk: dict, snapshot: SeedCarry | None, block: int, elapsed: float) -> None:
-            history.add_chunk(trainer.seeds, out_chunk, trainer.spec.threshold)
+            history.add_chunk(
+                trainer.seeds, out_chunk, trainer.spec.threshold, trainer.episode_sources
+            )
             if out is not None:
                 save_checkpoint(
                     out, trainer, snapshot, history, block, digest, elapsed, compile_s, resumes
