@@ -370,20 +370,27 @@ class Trainer:
         return carry, {"iterations": records, "evaluated": was_training & ~carry.diverged}
 
     def _eval_block(
-        self, policy_params: Any, eval_key: jax.Array, evaluated: jax.Array, block: jax.Array
+        self, policy_params: Any, eval_keys: jax.Array, evaluated: jax.Array, block: jax.Array
     ) -> dict:
-        """Evaluate one seed's policy after a block (and confirm a pass, where asked)."""
-        eval_key = jax.random.fold_in(eval_key, block)
-        eval_return = self.evaluate(policy_params, eval_key)
+        """Evaluate a group of seeds' policies after a block (and confirm a pass, where
+        asked); leading axis [seed] everywhere."""
+        eval_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, block)
+        eval_return = jax.vmap(self.evaluate)(policy_params, eval_keys)
         eval_return = jnp.where(evaluated, eval_return, jnp.nan)
         passed = evaluated & (eval_return >= self.spec.solve_score)
         eval_episodes = evaluated * self.run.eval_episodes
         confirm_return = jnp.full_like(eval_return, jnp.nan)
         if self.confirm_episodes:
-            # Computed for every seed (vmapped), used and charged only where the evaluation
-            # passed; its start states are not the evaluation's.
-            confirm_key = jax.random.fold_in(eval_key, 1)
-            confirm_return = self.evaluate(policy_params, confirm_key, self.confirm_episodes)
+            # Run only when a seed of the group passed (most evaluations fail); used and
+            # charged only where one did. Its start states are not the evaluation's.
+            def confirm() -> jax.Array:
+                keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(eval_keys, 1)
+                evaluate = lambda p, k: self.evaluate(p, k, self.confirm_episodes)  # noqa: E731
+                return jax.vmap(evaluate)(policy_params, keys)
+
+            confirm_return = jax.lax.cond(
+                jnp.any(passed), confirm, lambda: jnp.full_like(eval_return, jnp.nan)
+            )
             confirm_return = jnp.where(passed, confirm_return, jnp.nan)
             passed = passed & (confirm_return >= self.spec.solve_score)
             eval_episodes += jnp.isfinite(confirm_return) * self.confirm_episodes
@@ -439,8 +446,7 @@ class Trainer:
             policies = jax.vmap(self.algorithm.policy_params)(carries.algo_state)
 
             def score(_, params, keys, evaluated):  # nothing passes through the groups
-                scores = jax.vmap(self._eval_block, in_axes=(0, 0, 0, None))
-                return (), scores(params, keys, evaluated, block)
+                return (), self._eval_block(params, keys, evaluated, block)
 
             _, scores = self._in_groups(
                 score, self.eval_group, (), evaluated, policies, carries.eval_key, evaluated
