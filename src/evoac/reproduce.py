@@ -138,16 +138,16 @@ def _num(value: Any, digits: int = 0) -> str:
     return str(value)
 
 
-def _km(row: dict, measure: str, digits: int = 0) -> str:
-    """'median [lo, hi]' with '>B' for what was not reached within the budget B."""
-    budget = f">{row['budget']:,.0f}"
+def _reached(row: dict, value: Any) -> str:
+    """`value`, or '>B' where it was not reached within the row's budget B."""
+    return f">{row['budget']:,.0f}" if value is None else f"{value:,.0f}"
 
-    def fmt(value: Any) -> str:
-        return budget if value is None else f"{value:,.{digits}f}"
 
+def _km(row: dict, measure: str) -> str:
+    """'median [lo, hi]' of the Kaplan-Meier estimate, '>B' where not reached."""
     median = row[f"{measure}_km_median"]
     lo, hi = row[f"{measure}_km_ci95_lo"], row[f"{measure}_km_ci95_hi"]
-    return f"{fmt(median)} [{fmt(lo)}, {fmt(hi)}]"
+    return f"{_reached(row, median)} [{_reached(row, lo)}, {_reached(row, hi)}]"
 
 
 def _paper(episodes: dict, iterations: dict) -> str:
@@ -185,8 +185,8 @@ def table_markdown(rows: Sequence[dict]) -> str:
         extra.append(
             f"| {algo} | {preset} | {variant} | {e['budget']:,.0f} | {i['budget']:,.0f} | "
             f"{_num(e['first_hit_rmst'])} | {_num(i['first_hit_rmst'], 1)} | "
-            f"{_num(s['first_hit_km_median'])} | {_num(e['solved_rmst'])} | "
-            f"{_num(i['solved_rmst'], 1)} | {_num(s['solved_km_median'])} | "
+            f"{_reached(s, s['first_hit_km_median'])} | {_num(e['solved_rmst'])} | "
+            f"{_num(i['solved_rmst'], 1)} | {_reached(s, s['solved_km_median'])} | "
             f"{_num(e['first_hit_mean'])} | {_num(e['solved_mean'])} |"
         )
     return "\n".join(main) + "\n\n" + "\n".join(extra) + "\n"
