@@ -1,0 +1,183 @@
+"""The plan of a run: its settings, budgets in iterations and blocks, devices and seed groups.
+
+Everything here is decided on the host before anything compiles, from the `RunConfig`, the
+algorithm (episodes per iteration, parallel episodes) and the environment's spec.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from evoac.config import option
+from evoac.envs import EnvSpec, EvoacError
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Settings of a run that are not hyperparameters of the algorithm."""
+
+    algo: str = option("a2c", "algorithm name")
+    env_id: str = option("CartPole-v0", "environment id")
+    preset: str = option("paper", "named configuration of the algorithm")
+    seed: int = option(0, "first seed; seeds are seed..seed+num_seeds-1", low=0)
+    num_seeds: int = option(10, "number of seeds trained at once", low=1)
+    max_episodes: int = option(1000, "training-episode budget per seed", low=1)
+    eval_every: int = option(50, "training episodes between evaluations", low=1)
+    eval_episodes: int = option(100, "episodes per evaluation", low=1)
+    eval_greedy: bool = option(True, "evaluate the greedy (argmax) policy")
+    early_stop: bool = option(True, "a seed stops training once it is solved and hit")
+    chunk_blocks: int = option(0, "eval blocks per compiled chunk (0: about 20 chunks)", low=0)
+    confirm_episodes: int = option(
+        -1,
+        "fresh episodes a passing evaluation must also pass before a seed counts as solved "
+        "(0: none; -1: the environment's default, 500 on MountainCar-v0, else 0)",
+        low=-1,
+    )
+    devices: int = option(
+        0, "devices the seeds are split over (0: the most, up to all, that divide the seeds)", low=0
+    )
+    seed_group: int = option(
+        0,
+        "seeds a device steps side by side, group after group (0: up to 64 parallel "
+        "episodes, see `seed_group_size`)",
+        low=0,
+    )
+
+
+MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
+
+
+def split_devices(num_seeds: int, requested: int = 0) -> int:
+    """How many devices `num_seeds` seeds are split over: each device trains the same number.
+
+    `requested` 0 takes the most devices, up to all of them, that divide the seeds evenly
+    (100 seeds on 2 CPU devices: 2 x 50; 7 seeds: 1 x 7). Results depend on this number only
+    through floating-point rounding (a batch of 50 compiles to other vector code than one of
+    100), so the summary records it and `devices=N` pins it.
+    """
+    available = len(jax.devices())
+    if requested > available:
+        raise EvoacError(
+            f"devices={requested} but this process has {available}; use 0 (all) or at most "
+            f"{available} (more CPU devices: EVOAC_CPU_DEVICES=N before starting Python)"
+        )
+    if requested:
+        if num_seeds % requested:
+            raise EvoacError(
+                f"devices={requested} does not divide the {num_seeds} seeds; use a divisor or 0"
+            )
+        return requested
+    return max(d for d in range(1, min(available, num_seeds) + 1) if num_seeds % d == 0)
+
+
+GROUP_EPISODES = 64
+"""Parallel training episodes a device steps side by side, by default (see `seed_group_size`)."""
+EVAL_GROUP_EPISODES = 500
+"""The same for evaluation episodes: rollouts alone, which run best about this wide (es-best at
+100 seeds with the default evaluation: 11.0 s steady with groups of 5 seeds' 100 episodes, 11.3 s
+with all 50 of a device's seeds together, 13.9 s one seed at a time)."""
+
+
+def seed_group_size(
+    seeds_per_device: int, parallel_episodes: int, requested: int = 0, target: int = GROUP_EPISODES
+) -> int:
+    """How many of a device's seeds run side by side; the groups run one after the other.
+
+    Wide batches are slow on a CPU: an A2C update over 2,500 learners' padded episodes streams
+    tensors of 64 MB (many times the cache) through every layer, and a rollout steps until the
+    longest of all its episodes has ended. A small group keeps its tensors in cache and stops
+    at its own longest episode: at 100 seeds (50 per device), ea2c trains 1.7x as fast one
+    seed (50 learners) at a time as with all 50 seeds side by side; a2c, one episode per
+    seed, is fastest with all its seeds together. Queued ES candidates (`ES.lanes`) count as
+    no parallel episodes: a queue never waits for its longest episode, so all of a device's
+    seeds share one (es and es-best train alike in groups of 10 or 50 seeds, vanilla-ea2c
+    10% faster in one group of 50, which also compiles 0.5 s faster: no loop over groups).
+    `requested` 0 takes the largest divisor of the device's seeds with at most `target`
+    parallel episodes (at least one seed). Training and evaluation are grouped
+    apart (`seed_group`, `eval_group` of a `Trainer`). Results depend on the grouping only
+    through floating-point rounding.
+    """
+    if requested:
+        if seeds_per_device % requested:
+            raise EvoacError(
+                f"seed_group={requested} does not divide the {seeds_per_device} seeds of a "
+                f"device; use a divisor or 0"
+            )
+        return requested
+    most = max(1, target // max(1, parallel_episodes))
+    return max(g for g in range(1, min(most, seeds_per_device) + 1) if seeds_per_device % g == 0)
+
+
+def check_seeds(run: RunConfig) -> None:
+    """Raise a one-line error if the run's seeds go past `MAX_SEED`."""
+    last_seed = run.seed + run.num_seeds - 1
+    if last_seed > MAX_SEED:
+        raise EvoacError(
+            f"seeds {run.seed}..{last_seed} go past {MAX_SEED}; lower --seed or --seeds"
+        )
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How one run is laid out: its budget in iterations and eval blocks, its devices and its
+    groups of seeds. `Plan.make` derives it from the run, the algorithm and the env's spec."""
+
+    episodes_per_iteration: int
+    episode_sources: tuple[str, ...]
+    """The kinds of training episode an iteration runs (first hits are traced to them); with
+    more than one, `step` reports each kind's best return as `train/return_max/KIND`."""
+    confirm_episodes: int
+    total_iterations: int
+    iterations_per_block: int
+    total_blocks: int
+    chunk_blocks: int
+    seeds: list[int]
+    num_devices: int
+    mesh: Mesh
+    """The devices the seeds are split over, along the axis "seeds"."""
+    seed_group: int
+    eval_group: int
+
+    @classmethod
+    def make(cls, run: RunConfig, algorithm: Any, spec: EnvSpec) -> Plan:
+        """The plan of `run` for a built `algorithm`; one-line errors for budgets, device
+        counts and seed groups that do not fit."""
+        per_iteration = algorithm.episodes_per_iteration
+        if run.max_episodes < per_iteration:
+            raise EvoacError(
+                f"max_episodes={run.max_episodes} is below one iteration of {run.algo} "
+                f"({per_iteration} episodes); use at least {per_iteration}"
+            )
+        total_iterations = run.max_episodes // per_iteration
+        iterations_per_block = max(1, math.ceil(run.eval_every / per_iteration))
+        total_blocks = math.ceil(total_iterations / iterations_per_block)
+        num_devices = split_devices(run.num_seeds, run.devices)
+        local_seeds = run.num_seeds // num_devices
+        return cls(
+            episodes_per_iteration=per_iteration,
+            episode_sources=tuple(getattr(algorithm, "episode_sources", ("training",))),
+            confirm_episodes=(
+                spec.confirm_episodes if run.confirm_episodes < 0 else run.confirm_episodes
+            ),
+            total_iterations=total_iterations,
+            iterations_per_block=iterations_per_block,
+            total_blocks=total_blocks,
+            chunk_blocks=run.chunk_blocks or max(1, math.ceil(total_blocks / 20)),
+            seeds=list(range(run.seed, run.seed + run.num_seeds)),
+            num_devices=num_devices,
+            mesh=Mesh(np.array(jax.devices()[:num_devices]), ("seeds",)),
+            seed_group=seed_group_size(local_seeds, algorithm.parallel_episodes, run.seed_group),
+            eval_group=seed_group_size(local_seeds, run.eval_episodes, target=EVAL_GROUP_EPISODES),
+        )
+
+    @property
+    def seed_sharding(self) -> NamedSharding:
+        """Every seed's data on the device that trains it (leading axis: seeds)."""
+        return NamedSharding(self.mesh, P("seeds"))
