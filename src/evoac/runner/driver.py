@@ -1,0 +1,186 @@
+"""Running a trainer from start (or checkpoint) to results: `train`, `run_trainer`, `resume`."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evoac.config import validate
+from evoac.envs import EvoacError
+from evoac.registry import build_config
+from evoac.runner.compile import Trainer
+from evoac.runner.history import History
+from evoac.runner.plan import RunConfig
+from evoac.runner.program import SeedCarry
+from evoac.runner.progress import RunProgress
+from evoac.runner.rundir import (
+    atomic_write,
+    check_out_dir,
+    config_digest,
+    config_record,
+    existing_run_files,
+    inspect_run,
+    load_checkpoint,
+    lock_run_dir,
+    prepare_out_dir,
+    remove_stale_temps,
+    save_checkpoint,
+    save_results,
+    to_host,
+)
+from evoac.runner.summary import build_summary
+
+
+def train(
+    run: RunConfig,
+    algo_config: Any | None = None,
+    out: Path | None = None,
+    progress: Any = True,
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
+) -> dict:
+    """Train `run.num_seeds` seeds; write the results into `out` if given; return the summary.
+
+    An `out` holding another run is refused unless `overwrite` (replace it) or `resume`
+    (continue it when its settings are these; a finished one is returned as it is).
+    Everything is validated before anything is written.
+    """
+    start = time.perf_counter()
+    if algo_config is None:
+        algo_config = build_config(run.algo, run.preset)
+    validate(algo_config)
+    trainer = Trainer(run, algo_config)
+    return run_trainer(trainer, out, progress, overwrite=overwrite, resume=resume, start=start)
+
+
+def run_trainer(
+    trainer: Trainer,
+    out: Path | None = None,
+    progress: Any = True,
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
+    start: float | None = None,
+) -> dict:
+    """`train` for a `Trainer` built by the caller (e.g. a subclass); same arguments."""
+    start = time.perf_counter() if start is None else start
+    if overwrite and resume:
+        raise EvoacError("--overwrite and --resume exclude each other; pick one")
+    record = config_record(trainer.run, trainer.algo_config)
+    if out is None:
+        return _execute(trainer, None, record, progress, start)
+    out = Path(out)
+    if resume and existing_run_files(out):
+        with lock_run_dir(out, "--out"):
+            status = inspect_run(out, label="--out")
+            if config_digest(status.record) != config_digest(record):
+                raise EvoacError(
+                    f"--out {str(out)!r} holds a run with other settings; use --overwrite to "
+                    "replace it or another --out"
+                )
+            if status.finished:
+                return status.summary
+            return _execute(trainer, out, status.record, progress, start, from_checkpoint=True)
+    check_out_dir(out, overwrite)
+    prepare_out_dir(out)
+    with lock_run_dir(out, "--out"):
+        for name in existing_run_files(out):  # --overwrite: the old run's files, only those
+            (out / name).unlink(missing_ok=True)
+        remove_stale_temps(out)
+        atomic_write(out / "config.json", json.dumps(record, indent=2))
+        return _execute(trainer, out, record, progress, start)
+
+
+def resume(out: Path, progress: Any = True) -> dict:
+    """Continue the run in `out` (its settings come from `out/config.json`) to the end.
+
+    A finished run is left as it is and its summary returned. The results equal those of an
+    uninterrupted run, however often and wherever it was stopped.
+    """
+    start = time.perf_counter()
+    status = inspect_run(Path(out))
+    if status.finished:
+        return status.summary
+    with lock_run_dir(status.out, "--resume"):
+        status = inspect_run(status.out)  # again, under the lock: it may have ended meanwhile
+        if status.finished:
+            return status.summary
+        trainer = Trainer(status.run, status.algo_config)
+        return _execute(trainer, status.out, status.record, progress, start, from_checkpoint=True)
+
+
+def _execute(
+    trainer: Trainer,
+    out: Path | None,
+    record: dict,
+    progress: Any,
+    start: float,
+    from_checkpoint: bool = False,
+) -> dict:
+    """Run the chunks from the checkpoint in `out` (if `from_checkpoint`) or from the start."""
+    digest = config_digest(record)
+    history, carries, next_block = History(), None, 0
+    elapsed_before, compile_s, resumes = 0.0, 0.0, 0
+    if from_checkpoint:
+        checkpoint = load_checkpoint(out, trainer, digest)
+        resumes = 1
+        if checkpoint is not None:
+            carries, history = trainer.place(checkpoint.carries), checkpoint.history
+            next_block = checkpoint.next_block
+            elapsed_before, compile_s = checkpoint.elapsed_s, checkpoint.compile_s
+            resumes = checkpoint.resumes + 1
+        remove_stale_temps(out)
+
+    def pending() -> bool:
+        return next_block < trainer.total_blocks and bool(trainer.training_on_host(carries).any())
+
+    compiled = None
+    if carries is None:
+        carries, compiled, compile_s = trainer.start()
+    elif pending():
+        compiled, seconds = trainer.compile(carries)
+        compile_s += seconds
+    with RunProgress(progress, trainer) as bar:
+        if len(history):
+            bar.update(trainer, carries, history)
+
+        def record(out_chunk: dict, snapshot: SeedCarry | None, block: int, elapsed: float) -> None:
+            history.add_chunk(
+                trainer.seeds, out_chunk, trainer.spec.threshold, trainer.episode_sources
+            )
+            if out is not None:
+                save_checkpoint(
+                    out, trainer, snapshot, history, block, digest, elapsed, compile_s, resumes
+                )
+            if snapshot is not None:
+                bar.update(trainer, snapshot, history)
+
+        # Each chunk is recorded (history, checkpoint, progress) while the next one runs, so
+        # the host's work does not leave the devices idle. The next call donates the carries:
+        # the checkpoint and the progress bar read a host copy.
+        finished = None
+        while compiled is not None and pending():
+            carries, out_chunk = compiled(carries, jnp.int32(next_block))
+            next_block += trainer.chunk_blocks
+            if finished is not None:
+                record(*finished)
+            snapshot = None
+            if out is not None or bar.enabled:
+                snapshot = jax.tree.map(lambda x: np.array(to_host(x)), carries)
+            elapsed = elapsed_before + time.perf_counter() - start
+            finished = (out_chunk, snapshot, next_block, elapsed)
+        if finished is not None:
+            record(*finished)
+    wall = elapsed_before + time.perf_counter() - start
+    summary = build_summary(trainer, carries, history, wall, compile_s)
+    summary["resumes"] = resumes
+    if out is not None:
+        save_results(out, trainer, carries, history, summary)
+    return summary
