@@ -1,4 +1,4 @@
-"""Train many seeds as one compiled program; the only module that does I/O.
+"""Train many seeds as one compiled program; the only part of evoac that does I/O.
 
 Structure of the compiled chunk (compiled once per run, reused for every chunk):
 
