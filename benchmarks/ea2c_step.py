@@ -38,10 +38,16 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from throughput import ceiling_lane
 
-from evoac import networks
-from evoac.envs import make_env
-from evoac.hybrids import EvolutionaryA2C
-from evoac.registry import build_config
+import evoac
+
+# The devices and flags of `evoac train` (a CPU device per core), before evoac's modules start
+# JAX's backend; importing jax alone does not.
+evoac.configure_jax()
+
+from evoac import networks  # noqa: E402
+from evoac.envs import make_env  # noqa: E402
+from evoac.hybrids import EvolutionaryA2C  # noqa: E402
+from evoac.registry import build_config  # noqa: E402
 
 
 def on_every_device(fn: Callable, *args: Any) -> tuple[Callable, tuple]:

@@ -69,6 +69,9 @@ def worker_train(algo: str, seeds: int, budget: int, eval_mode: str, repeats: in
     """One run; `repeats - 1` more in the same process (the compiled program reused) give the
     steady time as the fastest run's, as the ceiling keeps its fastest repeat. `repeat_s` is
     their time, which is not part of the first run's whole process."""
+    import evoac
+
+    evoac.configure_jax()  # as `evoac train` runs: a CPU device per core, evoac's XLA flags
     from evoac.registry import build_config
     from evoac.runner import RunConfig, train
 
@@ -127,6 +130,9 @@ def ceiling_lane(env: Any, env_params: Any, choose: Callable, horizon: int) -> C
 
 
 def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
+    import evoac
+
+    evoac.configure_jax()  # the devices and flags of `evoac train`, before JAX starts
     import jax
     import numpy as np
     from jax.sharding import Mesh, NamedSharding

@@ -16,8 +16,7 @@ import itertools
 import time
 from pathlib import Path
 
-from evoac.registry import build_config, get_entry
-from evoac.runner import RunConfig, train
+import evoac
 
 GRIDS: dict[str, dict[str, list]] = {
     "a2c": {
@@ -54,6 +53,9 @@ def score(summary: dict) -> tuple[float, float]:
 
 
 def sweep(algo: str, env: str, seeds: int) -> list[tuple[dict, dict]]:
+    from evoac.registry import build_config, get_entry
+    from evoac.runner import RunConfig, train
+
     entry = get_entry(algo)
     grid = {
         k: v
@@ -88,6 +90,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=16)
     parser.add_argument("--env", default="CartPole-v0")
     args = parser.parse_args()
+    evoac.configure_jax()  # as `evoac train` runs: a CPU device per core, evoac's XLA flags
     out_dir = Path(__file__).with_name("sweeps")
     out_dir.mkdir(exist_ok=True)
     for algo in args.algos.split(","):

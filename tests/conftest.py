@@ -1,17 +1,19 @@
 """Shared fixtures: small, cheap, and real (gymnax envs, JAX keys)."""
 
 import _thread
-import os
 import signal
 import threading
 import time
 
-# Two CPU devices on any machine, so that the runner's split of seeds over devices is tested
-# (set before evoac starts JAX's CPU backend).
-os.environ.setdefault("EVOAC_CPU_DEVICES", "2")
+import evoac
+
+# Two CPU devices on any machine, so that the runner's split of seeds over devices is tested,
+# and evoac's XLA flags, as `evoac` runs: before anything imports JAX. The `evoac` processes
+# the tests start inherit them (XLA_FLAGS), so they compile as this one does.
+evoac.configure_jax(cpu_devices=2)
 
 import jax  # noqa: E402
-import pytest
+import pytest  # noqa: E402
 
 from evoac.envs import make_env  # noqa: E402
 

@@ -1,19 +1,23 @@
-"""evoac: hybrid evolution strategies + actor-critic reinforcement learning in JAX."""
+"""evoac: hybrid evolution strategies + actor-critic reinforcement learning in JAX.
 
-from typing import Any
+Importing evoac changes nothing global. `evoac.configure_jax()`, called before importing jax
+(the `evoac` command calls it), gives JAX one CPU device per core and evoac's XLA flags.
+"""
 
-from evoac._xla_flags import add_xla_cpu_flags
-
-add_xla_cpu_flags()  # before any evoac module imports JAX; cheap, imports no JAX itself
+from evoac.jax_setup import configure_jax
 
 __version__ = "0.1.0"
-__all__ = ["__version__", "load_policy"]
+__all__ = ["__version__", "configure_jax", "load_policy"]
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> object:
     # Lazy, so that `import evoac` stays cheap (no JAX) until a policy is asked for.
     if name == "load_policy":
         from evoac.policy import load_policy
 
         return load_policy
     raise AttributeError(f"module 'evoac' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,7 +1,13 @@
-"""Command-line interface: `evoac train | eval | render | list` and the commands others add."""
+"""Command-line interface: `evoac train | eval | render | list` and the commands others add.
+
+Importing this module loads no JAX: `main` first sets JAX up (`evoac.configure_jax`: CPU
+devices, XLA flags), then builds the commands, whose modules start JAX's backend.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -16,14 +22,32 @@ except ImportError:  # recent typer vendors click instead of depending on it
     from typer._click import exceptions as click_errors
     from typer.exceptions import Abort, Exit
 
-from evoac.config import field_help, parse_set_args
-from evoac.envs import ENV_SPECS, EvoacError
-from evoac.es import STRATEGY_DESCRIPTIONS
-from evoac.registry import ALGORITHMS, build_config, get_entry
+from evoac.jax_setup import configure_jax
+
+
+@functools.cache
+def build_app() -> typer.Typer:
+    """The `evoac` commands. Imports the registry, so JAX starts: `configure_jax` comes first."""
+    app = typer.Typer(
+        add_completion=False,
+        no_args_is_help=True,
+        rich_markup_mode=None,
+        help="evoac: hybrid evolution strategies + actor-critic RL in JAX.",
+    )
+    app.command(epilog=_config_fields_help(), context_settings={"max_content_width": 110})(train)
+    app.command()(reproduce)
+    app.command()(plot)
+    app.command("list")(list_all)
+    app.command("eval")(eval_run)
+    app.command()(render)
+    return app
 
 
 def _config_fields_help() -> str:
     """The fields of every algorithm's config, for `--set`, from their declared docs."""
+    from evoac.config import field_help
+    from evoac.registry import ALGORITHMS
+
     lines = ["Fields for --set field=value, per algorithm (default in brackets):"]
     seen: dict[type, str] = {}
     for name, entry in ALGORITHMS.items():
@@ -37,15 +61,6 @@ def _config_fields_help() -> str:
     return "\n".join(lines)
 
 
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    rich_markup_mode=None,
-    help="evoac: hybrid evolution strategies + actor-critic RL in JAX.",
-)
-
-
-@app.command(epilog=_config_fields_help(), context_settings={"max_content_width": 110})
 def train(
     ctx: typer.Context,
     algo: Annotated[
@@ -103,6 +118,9 @@ def train(
     The run checkpoints after every chunk; `evoac train --resume DIR` continues it after a
     crash or kill and ends with exactly the results of an uninterrupted run.
     """
+    from evoac.config import parse_set_args
+    from evoac.envs import EvoacError
+    from evoac.registry import build_config, get_entry
     from evoac.runner import RunConfig
     from evoac.runner import train as run_training
 
@@ -144,6 +162,7 @@ def train(
 
 def _resume(ctx: typer.Context, run_dir: Path, quiet: bool) -> None:
     """`evoac train --resume DIR`: the settings come from DIR, so no others may be given."""
+    from evoac.envs import EvoacError
     from evoac.runner import inspect_run, versions
     from evoac.runner import resume as resume_run
 
@@ -215,7 +234,6 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"results: {out}")
 
 
-@app.command()
 def reproduce(
     env: Annotated[str, typer.Option("--env", help="environment id")] = "CartPole-v0",
     seeds: Annotated[int, typer.Option(help="seeds per algorithm")] = 100,
@@ -253,6 +271,7 @@ def reproduce(
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
 ) -> None:
     """Train the paper's five systems and write tables, comparisons, the verdict and figures."""
+    from evoac.envs import EvoacError
     from evoac.reproduce import reproduce as run_reproduce
 
     if seeds < 1:
@@ -277,7 +296,6 @@ def reproduce(
     print(f"figures and tables: {out} ({len(paths)} files)")
 
 
-@app.command()
 def plot(
     run_dirs: Annotated[
         list[Path], typer.Argument(help="results directories (or a reproduce directory)")
@@ -302,16 +320,21 @@ def plot(
 
 def _strategy_algorithms() -> list[str]:
     """The algorithms whose config has a `strategy` field."""
+    from evoac.registry import ALGORITHMS
+
     return [
         name
         for name, entry in ALGORITHMS.items()
-        if "strategy" in {name for name, _, _ in field_help(entry.config_cls)}
+        if "strategy" in {field.name for field in dataclasses.fields(entry.config_cls)}
     ]
 
 
-@app.command("list")
 def list_all() -> None:
     """List algorithms, environments, presets and ES strategies."""
+    from evoac.envs import ENV_SPECS
+    from evoac.es import STRATEGY_DESCRIPTIONS
+    from evoac.registry import ALGORITHMS
+
     print("algorithms:")
     for name, entry in ALGORITHMS.items():
         print(f"  {name:<14} {entry.description}")
@@ -330,7 +353,6 @@ def list_all() -> None:
         print(f"  {name:<20} {text}")
 
 
-@app.command("eval")
 def eval_run(
     run_dir: Annotated[Path, typer.Argument(help="results directory of `evoac train`")],
     episodes: Annotated[int, typer.Option(help="episodes per seed")] = 100,
@@ -350,7 +372,6 @@ def eval_run(
     print(f"written: {run_dir / 'eval.json'}")
 
 
-@app.command()
 def render(
     run_dir: Annotated[Path, typer.Argument(help="results directory of `evoac train`")],
     out: Annotated[Path, typer.Option(help="GIF file to write")],
@@ -391,9 +412,15 @@ def _bad_parameter_message(err: Exception, argv: list[str] | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: bad input gives one line on stderr and exit code 2, never a traceback."""
+    """Entry point of `evoac`: sets JAX up (`configure_jax`), then runs the command.
+
+    Bad input gives one line on stderr and exit code 2, never a traceback.
+    """
+    configure_jax()
+    from evoac.envs import EvoacError
+
     try:
-        code = app(args=argv, standalone_mode=False)
+        code = build_app()(args=argv, standalone_mode=False)
     except EvoacError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -468,27 +468,3 @@ def _run_queue(
     carry = jax.lax.while_loop(cond, body, carry)
     results = carry["results"]
     return results[:, 0], results[:, 1].astype(jnp.int32)
-
-
-# ---- process-wide speed settings (at import, before any computation) -----------------------
-
-
-def _unroll_threefry_on_cpu() -> None:
-    """Lower JAX's threefry hash without its rolled 5-iteration loop on CPU too.
-
-    JAX rolls the hash into a `fori_loop` on CPU to save compile time, but inside an
-    environment loop that adds a nested while loop (with its own thunks and copies) to every
-    random draw of every step. Unrolled, the same bits come out, each step is cheaper and the
-    programs here even compile faster. A no-op if JAX's internals have moved.
-    """
-    try:
-        from jax._src.interpreters import mlir
-        from jax._src.random import threefry2x32 as threefry
-    except ImportError:  # pragma: no cover - depends on the JAX version
-        return
-    rule = getattr(threefry, "_threefry2x32_lowering_rule", None)
-    if rule is not None:
-        mlir.register_lowering(threefry.threefry2x32_p, rule, platform="cpu")
-
-
-_unroll_threefry_on_cpu()

@@ -1,0 +1,172 @@
+"""How evoac sets JAX up for its training programs: CPU devices, XLA flags, threefry lowering.
+
+Nothing here runs at import. `configure_jax` applies it; the `evoac` command calls it first
+thing, and a notebook or script calls it before importing jax:
+
+    import evoac
+
+    evoac.configure_jax()  # or configure_jax(cpu_devices=4)
+    import jax
+
+This module imports no JAX until `configure_jax` patches the lowering (importing jax starts no
+backend; gymnax, evosax and evoac's modules do).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+CPU_DEVICES_ENV = "EVOAC_CPU_DEVICES"
+"""How many CPU devices `configure_jax()` gives JAX when not told (default: one per core)."""
+
+DISABLE_ENV = "EVOAC_XLA_FLAGS"
+"""`EVOAC_XLA_FLAGS=0`: `configure_jax` leaves `XLA_FLAGS` alone, device count included."""
+
+DEVICE_COUNT_FLAG = "--xla_force_host_platform_device_count"
+"""One CPU device per core: XLA runs one device's program on about one core, so the runner
+splits the seeds over the devices (`RunConfig.devices`) to use every core."""
+
+SPEED_FLAGS = (
+    "--xla_cpu_use_fusion_emitters=false",
+    "--xla_cpu_experimental_ynn_fusion_type=-reduce",
+    "--xla_backend_extra_options=-disable-lsr",
+)
+"""XLA CPU flags that make evoac's programs compile or run faster (benchmarks/README.md).
+
+- The legacy loop emitters compile the training programs in about half the time of the newer
+  fusion emitters and run them about as fast; compile time is most of a short run.
+- No LLVM loop strength reduction (`-disable-lsr`): it rewrites only the integer index
+  arithmetic of XLA's loops, yet took a quarter of the CPU time of compiling ea2c's
+  initialisation (its Threefry hashes are long chains of adds) and 7% of its chunk's. Cold
+  start-up 0.4 to 0.8 s shorter for the hybrids, the results bit for bit the same, training as
+  fast.
+- No YNNPACK reduce fusions: over the two actions of a policy (log-softmax, entropy) they are
+  slower than XLA's own loops; without them A2C trains 11% faster at 100 seeds and ea2c 14%,
+  the others the same.
+"""
+
+TESTED_JAXLIB = ((0, 10),)
+"""jaxlib releases known to have `SPEED_FLAGS`: XLA aborts the process on a flag it does not
+know, so on other releases only the device count is set."""
+
+
+def cpu_device_count() -> int:
+    """`$EVOAC_CPU_DEVICES`, else the cores this process may run on."""
+    setting = os.environ.get(CPU_DEVICES_ENV, "").strip()
+    if setting.isdigit() and int(setting) > 0:
+        return int(setting)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def xla_flags(current: str, cpu_devices: int | None = None, *, speed: bool = True) -> str:
+    """`current` (an `XLA_FLAGS` value) with evoac's flags added where it does not set them.
+
+    The device count is `cpu_devices`, which replaces a count in `current`, else the count in
+    `current`, else `cpu_device_count()`. `speed` adds `SPEED_FLAGS` too.
+    """
+    tokens = current.split()
+    given = {token.split("=")[0]: i for i, token in enumerate(tokens)}
+    count = f"{DEVICE_COUNT_FLAG}={cpu_devices or cpu_device_count()}"
+    for flag in (count, *(SPEED_FLAGS if speed else ())):
+        name = flag.split("=")[0]
+        if name not in given:
+            tokens.append(flag)
+        elif flag is count and cpu_devices is not None:
+            tokens[given[name]] = flag
+    return " ".join(tokens)
+
+
+def configure_jax(cpu_devices: int | None = None) -> None:
+    """Set JAX up as the `evoac` command runs it; call it before importing jax.
+
+    Adds to `os.environ["XLA_FLAGS"]` (which JAX reads once, when it starts its backend, and
+    the processes started from this one inherit) the flags it does not set already:
+
+    - `--xla_force_host_platform_device_count=N`: N CPU devices, which the runner splits the
+      seeds over. N is `cpu_devices` (which replaces a count already in `XLA_FLAGS`), else
+      `$EVOAC_CPU_DEVICES`, else one per core this process may use.
+    - `SPEED_FLAGS`, on the jaxlib releases they were tested on.
+
+    `EVOAC_XLA_FLAGS=0` leaves `XLA_FLAGS` alone. Then it makes JAX lower its threefry hash
+    unrolled on CPU: the same random bits, cheaper steps (for programs compiled from now on).
+
+    Called once JAX's backend runs, it cannot change the device count or the flags: it warns
+    in one line and leaves `XLA_FLAGS` as it is.
+    """
+    if cpu_devices is not None and (
+        not isinstance(cpu_devices, int) or isinstance(cpu_devices, bool) or cpu_devices < 1
+    ):
+        raise ValueError(f"cpu_devices={cpu_devices!r}; expected an int >= 1 or None")
+    _set_xla_flags(cpu_devices)
+    _unroll_threefry_on_cpu()
+
+
+def _set_xla_flags(cpu_devices: int | None) -> None:
+    if os.environ.get(DISABLE_ENV, "").strip().lower() in ("0", "off", "false", "no"):
+        return
+    current = os.environ.get("XLA_FLAGS", "")
+    wanted = xla_flags(current, cpu_devices, speed=_jaxlib_tested())
+    if wanted.split() == current.split():
+        return
+    if _backend_started():
+        warnings.warn(
+            f"evoac.configure_jax(): JAX's backend already runs, with {_cpu_devices_now()}; "
+            "its device count and XLA flags cannot change now: call evoac.configure_jax() "
+            "before importing jax (in a notebook: restart the kernel)",
+            stacklevel=3,
+        )
+        return
+    os.environ["XLA_FLAGS"] = wanted
+
+
+def _jaxlib_tested() -> bool:
+    try:
+        from jaxlib.version import __version__  # 30 ms; starts no backend
+    except ImportError:  # pragma: no cover
+        return False
+    major_minor = tuple(int(part) for part in __version__.split(".")[:2] if part.isdigit())
+    return major_minor in TESTED_JAXLIB
+
+
+def _backend_started() -> bool:
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+
+        return xla_bridge.backends_are_initialized()
+    except (ImportError, AttributeError):  # pragma: no cover - depends on the JAX version
+        return True
+
+
+def _cpu_devices_now() -> str:
+    import jax
+
+    try:
+        count = len(jax.devices("cpu"))
+    except RuntimeError:  # pragma: no cover - no CPU backend (JAX_PLATFORMS)
+        count = 0
+    return f"{count} CPU device{'' if count == 1 else 's'}"
+
+
+def _unroll_threefry_on_cpu() -> None:
+    """Lower JAX's threefry hash without its rolled 5-iteration loop on CPU too.
+
+    JAX rolls the hash into a `fori_loop` on CPU to save compile time, but inside an
+    environment loop that adds a nested while loop (with its own thunks and copies) to every
+    random draw of every step. Unrolled, the same bits come out, each step is cheaper and the
+    programs here even compile faster. A no-op if JAX's internals have moved.
+    """
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as threefry
+    except ImportError:  # pragma: no cover - depends on the JAX version
+        return
+    rule = getattr(threefry, "_threefry2x32_lowering_rule", None)
+    if rule is not None:
+        mlir.register_lowering(threefry.threefry2x32_p, rule, platform="cpu")
