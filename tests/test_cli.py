@@ -16,12 +16,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import typer
 from flax import serialization
+from typer.testing import CliRunner
 
+import evoac.cli
+import evoac.config
+import evoac.runner
 from evoac.a2c import A2CConfig
 from evoac.envs import ENV_SPECS
 from evoac.es import ESConfig
 from evoac.registry import ALGORITHMS, build_config
+from evoac.runner import RunConfig
 
 EVOAC = [sys.executable, "-m", "evoac.cli"]
 SCRIPT = str(Path(sys.executable).parent / "evoac")
@@ -41,6 +47,12 @@ BAD_INPUTS = {
         ["seed_group=3", "the 2 seeds of a device"],
     ),
     "negative-seed-group": (["a2c", "--seed-group", "-1"], ["seed_group=-1", ">= 0"]),
+    "negative-max-episodes": (
+        ["a2c", "--max-episodes", "-1"],
+        ["--max-episodes '-1'", "max_episodes=-1", ">= 1"],
+    ),
+    "devices-not-int": (["a2c", "--devices", "x"], ["--devices 'x'", "integer"]),
+    "zero-eval-episodes": (["a2c", "--eval-episodes=0"], ["--eval-episodes '0'", ">= 1"]),
 }
 
 # bad inputs that also run as a process of their own (argument parser, EvoacError, file system)
@@ -235,3 +247,54 @@ def test_train_help_lists_options_and_config_fields(cli):
         for field in dataclasses.fields(config_cls):
             assert field.name in stdout, field.name
     assert "discount factor" in stdout  # field docs become the help text
+
+
+def squeeze(text: str) -> str:
+    return "".join(text.split())  # --help wraps lines anywhere
+
+
+def test_train_help_has_an_option_per_run_config_field_with_its_help(cli):
+    stdout = cli["help"][1]
+    for field in dataclasses.fields(RunConfig):
+        if field.name == "algo":
+            continue
+        flag = {"env_id": "--env", "num_seeds": "--seeds"}.get(field.name)
+        flag = flag or "--" + field.name.replace("_", "-")
+        if field.type in (bool, "bool"):
+            flag = f"{flag} / --no-{flag[2:]}"
+        assert flag in stdout, flag
+        assert squeeze(field.metadata["help"]) in squeeze(stdout), field.name
+
+
+def test_train_help_lists_the_choices_of_every_config_field(cli):
+    stdout = squeeze(cli["help"][1])
+    assert "activation[relu|tanh]" in stdout
+    for entry in ALGORITHMS.values():
+        for field in dataclasses.fields(entry.config_cls):
+            if field.metadata.get("choices"):
+                listed = f"{field.name}[{'|'.join(map(str, field.metadata['choices']))}]"
+                assert listed in stdout, listed
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfigWithChoice(RunConfig):
+    backend: str = evoac.config.option(
+        "gymnax", "where the episodes run", choices=("gymnax", "gymnasium")
+    )
+
+
+def test_a_run_config_choice_field_becomes_an_option_with_its_choices(monkeypatch):
+    monkeypatch.setattr(evoac.runner, "RunConfig", RunConfigWithChoice)
+    app = typer.Typer(rich_markup_mode=None)
+    app.command()(evoac.cli._with_run_options(evoac.cli.train))
+    app.command("other")(evoac.cli.list_all)  # two commands: `train` is a subcommand
+    help_text = CliRunner().invoke(app, ["train", "--help"]).output
+    assert "--backend [gymnax|gymnasium]" in help_text
+    assert "where the episodes run" in help_text
+    argv = ["train", "a2c", "--backend", "brax"]
+    with pytest.raises(typer.BadParameter) as err:
+        app(args=argv, standalone_mode=False)
+    assert evoac.cli._bad_parameter_message(err.value, argv) == (
+        "--backend 'brax' is not allowed: backend='brax' is not allowed; "
+        "expected one of gymnax, gymnasium"
+    )

@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import sys
+import textwrap
+import typing
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -24,6 +27,10 @@ except ImportError:  # recent typer vendors click instead of depending on it
 
 from evoac.jax_setup import configure_jax
 
+RUN_FLAGS = {"env_id": "--env", "num_seeds": "--seeds"}
+"""`evoac train` options named otherwise than their `RunConfig` field."""
+KEYWORD = inspect.Parameter.KEYWORD_ONLY
+
 
 @functools.cache
 def build_app() -> typer.Typer:
@@ -34,7 +41,9 @@ def build_app() -> typer.Typer:
         rich_markup_mode=None,
         help="evoac: hybrid evolution strategies + actor-critic RL in JAX.",
     )
-    app.command(epilog=_config_fields_help(), context_settings={"max_content_width": 110})(train)
+    app.command(epilog=_config_fields_help(), context_settings={"max_content_width": 110})(
+        _with_run_options(train)
+    )
     app.command()(reproduce)
     app.command()(plot)
     app.command("list")(list_all)
@@ -48,7 +57,7 @@ def _config_fields_help() -> str:
     from evoac.config import field_help
     from evoac.registry import ALGORITHMS
 
-    lines = ["Fields for --set field=value, per algorithm (default in brackets):"]
+    lines = ["Fields for --set field=value, per algorithm (choices, default in brackets):"]
     seen: dict[type, str] = {}
     for name, entry in ALGORITHMS.items():
         if entry.config_cls in seen:
@@ -56,9 +65,67 @@ def _config_fields_help() -> str:
             continue
         seen[entry.config_cls] = name
         lines.append(f"\n\b\n{name}:")
-        for field_name, text, default in field_help(entry.config_cls):
-            lines.append(f"  {field_name:<22} {text} [{default}]")
+        for field_name, text, default, choices in field_help(entry.config_cls):
+            lines += _field_lines(field_name, f"{text} [{default}]", choices)
     return "\n".join(lines)
+
+
+def _field_lines(name: str, text: str, choices: tuple | None) -> list[str]:
+    """`name [a|b]` and its text in two columns; a long list of choices wraps at its bars."""
+    head = f"{name} [{'|'.join(map(str, choices))}]" if choices else name
+    if len(head) <= 22:
+        return [f"  {head:<22} {text}"]
+    heads = textwrap.wrap(head.replace("|", "| "), 104, subsequent_indent="  ")
+    return [f"  {line.replace('| ', '|')}" for line in heads] + [f"  {'':<22} {text}"]
+
+
+def _with_run_options(command: typing.Callable) -> typing.Callable:
+    """`command(ctx, algo, ..., **run)` with an option per `RunConfig` field (but `algo`) after
+    ALGO, from the field's help, default and allowed values; typer passes them in `run`."""
+    from evoac.runner import RunConfig
+
+    hints = typing.get_type_hints(RunConfig)
+    options = []
+    for field in dataclasses.fields(RunConfig):
+        if field.name == "algo":  # the ALGO argument
+            continue
+        hint, default, text = hints[field.name], field.default, field.metadata["help"]
+        if field.name == "max_episodes":  # None: the algorithm's own budget
+            hint, default, text = hint | None, None, f"{text} [the algorithm's default]"
+        flags = [RUN_FLAGS[field.name]] if field.name in RUN_FLAGS else []
+        choices = field.metadata.get("choices")
+        metavar = f"[{'|'.join(map(str, choices))}]" if choices else None
+        info = typer.Option(*flags, help=text, metavar=metavar, callback=_check_run_option)
+        options.append(
+            inspect.Parameter(
+                field.name, KEYWORD, default=default, annotation=Annotated[hint, info]
+            )
+        )
+    ctx, algo, *rest = inspect.signature(command, eval_str=True).parameters.values()
+    rest = [p.replace(kind=KEYWORD) for p in rest if p.kind is not p.VAR_KEYWORD]
+
+    @functools.wraps(command)
+    def with_options(**kwargs: Any) -> None:
+        command(**kwargs)
+
+    with_options.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+        [ctx.replace(kind=KEYWORD), algo.replace(kind=KEYWORD), *options, *rest]
+    )
+    return with_options
+
+
+def _check_run_option(param: typer.CallbackParam, value: Any) -> Any:
+    """A `RunConfig` option's value checked against its field's range and choices."""
+    from evoac.config import check_field
+    from evoac.envs import EvoacError
+    from evoac.runner import RunConfig
+
+    if value is not None:
+        try:
+            check_field(RunConfig, param.name, value)
+        except EvoacError as err:
+            raise typer.BadParameter(str(err)) from None
+    return value
 
 
 def train(
@@ -66,13 +133,6 @@ def train(
     algo: Annotated[
         str | None, typer.Argument(help="algorithm name (see `evoac list`); not with --resume")
     ] = None,
-    env: Annotated[str, typer.Option("--env", help="environment id")] = "CartPole-v0",
-    seed: Annotated[int, typer.Option(help="first seed; seeds are SEED..SEED+SEEDS-1")] = 0,
-    seeds: Annotated[int, typer.Option(help="number of seeds trained at once")] = 10,
-    max_episodes: Annotated[
-        int | None, typer.Option(help="training-episode budget per seed [algorithm default]")
-    ] = None,
-    preset: Annotated[str, typer.Option(help="named configuration (see `evoac list`)")] = "paper",
     out: Annotated[Path | None, typer.Option(help="results directory [runs/ALGO-ENV-TIME]")] = None,
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="override a config field: field=value")
@@ -80,30 +140,6 @@ def train(
     strategy: Annotated[
         str | None, typer.Option(help="ES strategy, same as --set strategy=NAME (see `evoac list`)")
     ] = None,
-    eval_every: Annotated[int, typer.Option(help="training episodes between evaluations")] = 50,
-    eval_episodes: Annotated[int, typer.Option(help="episodes per evaluation")] = 100,
-    early_stop: Annotated[
-        bool, typer.Option(help="a seed stops once it is solved and has hit the threshold")
-    ] = True,
-    chunk_blocks: Annotated[
-        int,
-        typer.Option(help="evaluation blocks per compiled chunk; checkpoint after each [~20]"),
-    ] = 0,
-    confirm_episodes: Annotated[
-        int,
-        typer.Option(
-            help="fresh episodes that must confirm a passing evaluation before a seed is "
-            "solved (0: none; -1: the env's default, 500 on MountainCar-v0)"
-        ),
-    ] = -1,
-    devices: Annotated[
-        int,
-        typer.Option(help="devices the seeds are split over (0: the most that divide the seeds)"),
-    ] = 0,
-    seed_group: Annotated[
-        int,
-        typer.Option(help="seeds a device steps side by side, group after group (0: auto)"),
-    ] = 0,
     resume: Annotated[
         Path | None,
         typer.Option(
@@ -112,6 +148,7 @@ def train(
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="replace the run already in --out")] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+    **run: Any,
 ) -> None:
     """Train SEEDS seeds of ALGO at once and write the results directory.
 
@@ -138,25 +175,14 @@ def train(
                 f"{', '.join(_strategy_algorithms())}"
             )
         overrides["strategy"] = strategy
-    config = build_config(algo, preset, overrides)
-    run = RunConfig(
-        algo=algo,
-        env_id=env,
-        preset=preset,
-        seed=seed,
-        num_seeds=seeds,
-        max_episodes=max_episodes if max_episodes is not None else entry.default_max_episodes,
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        early_stop=early_stop,
-        chunk_blocks=chunk_blocks,
-        confirm_episodes=confirm_episodes,
-        devices=devices,
-        seed_group=seed_group,
-    )
+    config = build_config(algo, run["preset"], overrides)
+    if run["max_episodes"] is None:
+        run["max_episodes"] = entry.default_max_episodes
     if out is None:
-        out = Path("runs") / f"{algo}-{env}-{datetime.now():%Y%m%d-%H%M%S}"
-    summary = run_training(run, config, out=out, progress=not quiet, overwrite=overwrite)
+        out = Path("runs") / f"{algo}-{run['env_id']}-{datetime.now():%Y%m%d-%H%M%S}"
+    summary = run_training(
+        RunConfig(algo=algo, **run), config, out=out, progress=not quiet, overwrite=overwrite
+    )
     _print_summary(summary, out)
 
 

@@ -35,9 +35,12 @@ def option(
     return dataclasses.field(default=default, metadata=metadata)
 
 
-def field_help(config_cls: type) -> list[tuple[str, str, Any]]:
-    """`(name, help, default)` for every field of a config class."""
-    return [(f.name, f.metadata.get("help", ""), f.default) for f in dataclasses.fields(config_cls)]
+def field_help(config_cls: type) -> list[tuple[str, str, Any, tuple[Any, ...] | None]]:
+    """`(name, help, default, choices)` for every field of a config class."""
+    return [
+        (f.name, f.metadata.get("help", ""), f.default, f.metadata.get("choices"))
+        for f in dataclasses.fields(config_cls)
+    ]
 
 
 def _allowed(meta: dict) -> str:
@@ -65,6 +68,12 @@ def _check_value(name: str, value: Any, meta: dict) -> None:
         if too_low or too_high or not math.isfinite(v):
             allowed = _allowed(meta) or "a finite number"
             raise EvoacError(f"{name}={v!r} is out of range; expected {allowed}")
+
+
+def check_field(config_cls: type, name: str, value: Any) -> None:
+    """Raise a one-line `EvoacError` unless `value` is in field `name`'s range or choices."""
+    (field,) = (f for f in dataclasses.fields(config_cls) if f.name == name)
+    _check_value(name, value, field.metadata)
 
 
 def _matches(value: Any, hint: Any) -> bool:
