@@ -85,18 +85,17 @@ def configure_jax(cpu_devices: int | None = None) -> None:
     """Set JAX up as the `evoac` command runs it; call it before importing jax.
 
     Adds to `os.environ["XLA_FLAGS"]` (which JAX reads once, when it starts its backend, and
-    the processes started from this one inherit) the flags it does not set already:
+    which the processes started from this one inherit) the flags it does not set already:
 
     - `--xla_force_host_platform_device_count=N`: N CPU devices, which the runner splits the
-      seeds over. N is `cpu_devices` (which replaces a count already in `XLA_FLAGS`), else
-      `$EVOAC_CPU_DEVICES`, else one per core this process may use.
+      seeds over. N is `cpu_devices` (replacing a count already in `XLA_FLAGS`), else the count
+      already there, else `$EVOAC_CPU_DEVICES`, else one per core this process may use.
     - `SPEED_FLAGS`, on the jaxlib releases they were tested on.
 
-    `EVOAC_XLA_FLAGS=0` leaves `XLA_FLAGS` alone. Then it makes JAX lower its threefry hash
-    unrolled on CPU: the same random bits, cheaper steps (for programs compiled from now on).
-
-    Called once JAX's backend runs, it cannot change the device count or the flags: it warns
-    in one line and leaves `XLA_FLAGS` as it is.
+    `EVOAC_XLA_FLAGS=0` leaves `XLA_FLAGS` alone. Called once JAX's backend runs, it cannot
+    change the device count or the flags: it warns in one line and leaves `XLA_FLAGS` alone.
+    Either way, JAX then lowers its threefry hash unrolled on CPU: the same random bits,
+    cheaper steps, for the programs compiled from then on.
     """
     if cpu_devices is not None and (
         not isinstance(cpu_devices, int) or isinstance(cpu_devices, bool) or cpu_devices < 1
