@@ -1,11 +1,20 @@
-"""Command-line interface: `evoac train | eval | render | list` and the commands others add."""
+"""Command-line interface: `evoac train | eval | render | list` and the commands others add.
+
+Importing this module loads no JAX: `main` first sets JAX up (`evoac.configure_jax`: CPU
+devices, XLA flags), then builds the commands, whose modules start JAX's backend.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import inspect
 import sys
+import textwrap
+import typing
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -16,15 +25,39 @@ except ImportError:  # recent typer vendors click instead of depending on it
     from typer._click import exceptions as click_errors
     from typer.exceptions import Abort, Exit
 
-from evoac.config import field_help, parse_set_args
-from evoac.envs import ENV_SPECS, EvoacError
-from evoac.es import STRATEGY_DESCRIPTIONS
-from evoac.registry import ALGORITHMS, build_config, get_entry
+from evoac.jax_setup import configure_jax
+
+RUN_FLAGS = {"env_id": "--env", "num_seeds": "--seeds"}
+"""`evoac train` options named otherwise than their `RunConfig` field."""
+KEYWORD = inspect.Parameter.KEYWORD_ONLY
+
+
+@functools.cache
+def build_app() -> typer.Typer:
+    """The `evoac` commands. Imports the registry, so JAX starts: `configure_jax` comes first."""
+    app = typer.Typer(
+        add_completion=False,
+        no_args_is_help=True,
+        rich_markup_mode=None,
+        help="evoac: hybrid evolution strategies + actor-critic RL in JAX.",
+    )
+    app.command(epilog=_config_fields_help(), context_settings={"max_content_width": 110})(
+        _with_run_options(train)
+    )
+    app.command()(reproduce)
+    app.command()(plot)
+    app.command("list")(list_all)
+    app.command("eval")(eval_run)
+    app.command()(render)
+    return app
 
 
 def _config_fields_help() -> str:
     """The fields of every algorithm's config, for `--set`, from their declared docs."""
-    lines = ["Fields for --set field=value, per algorithm (default in brackets):"]
+    from evoac.config import field_help
+    from evoac.registry import ALGORITHMS
+
+    lines = ["Fields for --set field=value, per algorithm (choices, default in brackets):"]
     seen: dict[type, str] = {}
     for name, entry in ALGORITHMS.items():
         if entry.config_cls in seen:
@@ -32,32 +65,74 @@ def _config_fields_help() -> str:
             continue
         seen[entry.config_cls] = name
         lines.append(f"\n\b\n{name}:")
-        for field_name, text, default in field_help(entry.config_cls):
-            lines.append(f"  {field_name:<22} {text} [{default}]")
+        for field_name, text, default, choices in field_help(entry.config_cls):
+            lines += _field_lines(field_name, f"{text} [{default}]", choices)
     return "\n".join(lines)
 
 
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    rich_markup_mode=None,
-    help="evoac: hybrid evolution strategies + actor-critic RL in JAX.",
-)
+def _field_lines(name: str, text: str, choices: tuple | None) -> list[str]:
+    """`name [a|b]` and its text in two columns; a long list of choices wraps at its bars."""
+    head = f"{name} [{'|'.join(map(str, choices))}]" if choices else name
+    if len(head) <= 22:
+        return [f"  {head:<22} {text}"]
+    heads = textwrap.wrap(head.replace("|", "| "), 104, subsequent_indent="  ")
+    return [f"  {line.replace('| ', '|')}" for line in heads] + [f"  {'':<22} {text}"]
 
 
-@app.command(epilog=_config_fields_help(), context_settings={"max_content_width": 110})
+def _with_run_options(command: typing.Callable) -> typing.Callable:
+    """`command(ctx, algo, ..., **run)` with an option per `RunConfig` field (but `algo`) after
+    ALGO, from the field's help, default and allowed values; typer passes them in `run`."""
+    from evoac.runner import RunConfig
+
+    hints = typing.get_type_hints(RunConfig)
+    options = []
+    for field in dataclasses.fields(RunConfig):
+        if field.name == "algo":  # the ALGO argument
+            continue
+        hint, default, text = hints[field.name], field.default, field.metadata["help"]
+        if field.name == "max_episodes":  # None: the algorithm's own budget
+            hint, default, text = hint | None, None, f"{text} [the algorithm's default]"
+        flags = [RUN_FLAGS[field.name]] if field.name in RUN_FLAGS else []
+        choices = field.metadata.get("choices")
+        metavar = f"[{'|'.join(map(str, choices))}]" if choices else None
+        info = typer.Option(*flags, help=text, metavar=metavar, callback=_check_run_option)
+        options.append(
+            inspect.Parameter(
+                field.name, KEYWORD, default=default, annotation=Annotated[hint, info]
+            )
+        )
+    ctx, algo, *rest = inspect.signature(command, eval_str=True).parameters.values()
+    rest = [p.replace(kind=KEYWORD) for p in rest if p.kind is not p.VAR_KEYWORD]
+
+    @functools.wraps(command)
+    def with_options(**kwargs: Any) -> None:
+        command(**kwargs)
+
+    with_options.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+        [ctx.replace(kind=KEYWORD), algo.replace(kind=KEYWORD), *options, *rest]
+    )
+    return with_options
+
+
+def _check_run_option(param: typer.CallbackParam, value: Any) -> Any:
+    """A `RunConfig` option's value checked against its field's range and choices."""
+    from evoac.config import check_field
+    from evoac.envs import EvoacError
+    from evoac.runner import RunConfig
+
+    if value is not None:
+        try:
+            check_field(RunConfig, param.name, value)
+        except EvoacError as err:
+            raise typer.BadParameter(str(err)) from None
+    return value
+
+
 def train(
     ctx: typer.Context,
     algo: Annotated[
         str | None, typer.Argument(help="algorithm name (see `evoac list`); not with --resume")
     ] = None,
-    env: Annotated[str, typer.Option("--env", help="environment id")] = "CartPole-v0",
-    seed: Annotated[int, typer.Option(help="first seed; seeds are SEED..SEED+SEEDS-1")] = 0,
-    seeds: Annotated[int, typer.Option(help="number of seeds trained at once")] = 10,
-    max_episodes: Annotated[
-        int | None, typer.Option(help="training-episode budget per seed [algorithm default]")
-    ] = None,
-    preset: Annotated[str, typer.Option(help="named configuration (see `evoac list`)")] = "paper",
     out: Annotated[Path | None, typer.Option(help="results directory [runs/ALGO-ENV-TIME]")] = None,
     set_: Annotated[
         list[str] | None, typer.Option("--set", help="override a config field: field=value")
@@ -65,30 +140,6 @@ def train(
     strategy: Annotated[
         str | None, typer.Option(help="ES strategy, same as --set strategy=NAME (see `evoac list`)")
     ] = None,
-    eval_every: Annotated[int, typer.Option(help="training episodes between evaluations")] = 50,
-    eval_episodes: Annotated[int, typer.Option(help="episodes per evaluation")] = 100,
-    early_stop: Annotated[
-        bool, typer.Option(help="a seed stops once it is solved and has hit the threshold")
-    ] = True,
-    chunk_blocks: Annotated[
-        int,
-        typer.Option(help="evaluation blocks per compiled chunk; checkpoint after each [~20]"),
-    ] = 0,
-    confirm_episodes: Annotated[
-        int,
-        typer.Option(
-            help="fresh episodes that must confirm a passing evaluation before a seed is "
-            "solved (0: none; -1: the env's default, 500 on MountainCar-v0)"
-        ),
-    ] = -1,
-    devices: Annotated[
-        int,
-        typer.Option(help="devices the seeds are split over (0: the most that divide the seeds)"),
-    ] = 0,
-    seed_group: Annotated[
-        int,
-        typer.Option(help="seeds a device steps side by side, group after group (0: auto)"),
-    ] = 0,
     resume: Annotated[
         Path | None,
         typer.Option(
@@ -97,12 +148,16 @@ def train(
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="replace the run already in --out")] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+    **run: Any,
 ) -> None:
     """Train SEEDS seeds of ALGO at once and write the results directory.
 
     The run checkpoints after every chunk; `evoac train --resume DIR` continues it after a
     crash or kill and ends with exactly the results of an uninterrupted run.
     """
+    from evoac.config import parse_set_args
+    from evoac.envs import EvoacError
+    from evoac.registry import build_config, get_entry
     from evoac.runner import RunConfig
     from evoac.runner import train as run_training
 
@@ -120,30 +175,20 @@ def train(
                 f"{', '.join(_strategy_algorithms())}"
             )
         overrides["strategy"] = strategy
-    config = build_config(algo, preset, overrides)
-    run = RunConfig(
-        algo=algo,
-        env_id=env,
-        preset=preset,
-        seed=seed,
-        num_seeds=seeds,
-        max_episodes=max_episodes if max_episodes is not None else entry.default_max_episodes,
-        eval_every=eval_every,
-        eval_episodes=eval_episodes,
-        early_stop=early_stop,
-        chunk_blocks=chunk_blocks,
-        confirm_episodes=confirm_episodes,
-        devices=devices,
-        seed_group=seed_group,
-    )
+    config = build_config(algo, run["preset"], overrides)
+    if run["max_episodes"] is None:
+        run["max_episodes"] = entry.default_max_episodes
     if out is None:
-        out = Path("runs") / f"{algo}-{env}-{datetime.now():%Y%m%d-%H%M%S}"
-    summary = run_training(run, config, out=out, progress=not quiet, overwrite=overwrite)
+        out = Path("runs") / f"{algo}-{run['env_id']}-{datetime.now():%Y%m%d-%H%M%S}"
+    summary = run_training(
+        RunConfig(algo=algo, **run), config, out=out, progress=not quiet, overwrite=overwrite
+    )
     _print_summary(summary, out)
 
 
 def _resume(ctx: typer.Context, run_dir: Path, quiet: bool) -> None:
     """`evoac train --resume DIR`: the settings come from DIR, so no others may be given."""
+    from evoac.envs import EvoacError
     from evoac.runner import inspect_run, versions
     from evoac.runner import resume as resume_run
 
@@ -215,7 +260,6 @@ def _print_summary(summary: dict, out: Path) -> None:
     print(f"results: {out}")
 
 
-@app.command()
 def reproduce(
     env: Annotated[str, typer.Option("--env", help="environment id")] = "CartPole-v0",
     seeds: Annotated[int, typer.Option(help="seeds per algorithm")] = 100,
@@ -253,6 +297,7 @@ def reproduce(
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
 ) -> None:
     """Train the paper's five systems and write tables, comparisons, the verdict and figures."""
+    from evoac.envs import EvoacError
     from evoac.reproduce import reproduce as run_reproduce
 
     if seeds < 1:
@@ -277,7 +322,6 @@ def reproduce(
     print(f"figures and tables: {out} ({len(paths)} files)")
 
 
-@app.command()
 def plot(
     run_dirs: Annotated[
         list[Path], typer.Argument(help="results directories (or a reproduce directory)")
@@ -302,16 +346,21 @@ def plot(
 
 def _strategy_algorithms() -> list[str]:
     """The algorithms whose config has a `strategy` field."""
+    from evoac.registry import ALGORITHMS
+
     return [
         name
         for name, entry in ALGORITHMS.items()
-        if "strategy" in {name for name, _, _ in field_help(entry.config_cls)}
+        if "strategy" in {field.name for field in dataclasses.fields(entry.config_cls)}
     ]
 
 
-@app.command("list")
 def list_all() -> None:
     """List algorithms, environments, presets and ES strategies."""
+    from evoac.envs import ENV_SPECS
+    from evoac.es import STRATEGY_DESCRIPTIONS
+    from evoac.registry import ALGORITHMS
+
     print("algorithms:")
     for name, entry in ALGORITHMS.items():
         print(f"  {name:<14} {entry.description}")
@@ -330,7 +379,6 @@ def list_all() -> None:
         print(f"  {name:<20} {text}")
 
 
-@app.command("eval")
 def eval_run(
     run_dir: Annotated[Path, typer.Argument(help="results directory of `evoac train`")],
     episodes: Annotated[int, typer.Option(help="episodes per seed")] = 100,
@@ -350,7 +398,6 @@ def eval_run(
     print(f"written: {run_dir / 'eval.json'}")
 
 
-@app.command()
 def render(
     run_dir: Annotated[Path, typer.Argument(help="results directory of `evoac train`")],
     out: Annotated[Path, typer.Option(help="GIF file to write")],
@@ -391,9 +438,15 @@ def _bad_parameter_message(err: Exception, argv: list[str] | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point: bad input gives one line on stderr and exit code 2, never a traceback."""
+    """Entry point of `evoac`: sets JAX up (`configure_jax`), then runs the command.
+
+    Bad input gives one line on stderr and exit code 2, never a traceback.
+    """
+    configure_jax()
+    from evoac.envs import EvoacError
+
     try:
-        code = app(args=argv, standalone_mode=False)
+        code = build_app()(args=argv, standalone_mode=False)
     except EvoacError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
