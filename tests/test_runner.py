@@ -156,7 +156,7 @@ def test_seed_alone_and_chunk_size_do_not_change_results(a2c_batch, tmp_path):
 
 
 def test_seeds_split_over_the_most_devices_that_divide_them():
-    assert len(jax.devices()) == 2  # conftest: EVOAC_CPU_DEVICES=2
+    assert len(jax.devices()) == 2  # conftest: configure_jax(cpu_devices=2)
     assert [split_devices(n) for n in (1, 2, 7, 8, 100)] == [1, 2, 1, 2, 2]
     assert split_devices(8, requested=1) == 1
     with pytest.raises(EvoacError, match="devices=2 does not divide the 7 seeds"):

@@ -66,7 +66,8 @@ def split_devices(num_seeds: int, requested: int = 0) -> int:
     if requested > available:
         raise EvoacError(
             f"devices={requested} but this process has {available}; use 0 (all) or at most "
-            f"{available} (more CPU devices: EVOAC_CPU_DEVICES=N before starting Python)"
+            f"{available} (more CPU devices: EVOAC_CPU_DEVICES=N for the evoac command, "
+            "evoac.configure_jax(cpu_devices=N) before importing jax in Python)"
         )
     if requested:
         if num_seeds % requested:
