@@ -1,22 +1,28 @@
-"""Environment ids, masked whole-episode rollouts, and gymnax / Gymnasium CartPole parity."""
+"""Environment specs, masked whole-episode rollouts, and parity with the Gymnasium twins."""
 
 import subprocess
 import sys
+import warnings
 
 import gymnasium
+import gymnax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evoac import envs
 from evoac.envs import (
     ENV_SPECS,
     QUEUE_BLOCK,
+    EnvSpec,
     EvoacError,
     episode_returns,
     get_env_spec,
+    gymnasium_twins,
     make_env,
     queued_episode_returns,
+    register_env,
     rollout,
 )
 
@@ -38,18 +44,75 @@ def batch_rollout(env_tuple, policy, horizon, num_episodes, seed=0):
 
 
 @pytest.mark.parametrize(
-    ("env_id", "horizon", "threshold", "solve_score"),
+    ("env_id", "horizon", "threshold", "solve_score", "num_actions"),
     [
-        ("CartPole-v0", 200, 200, 195),
-        ("CartPole-v1", 500, 500, 475),
-        ("MountainCar-v0", 200, -110, -110),
-        ("Acrobot-v1", 500, -100, -100),
+        ("CartPole-v0", 200, 200, 195, 2),
+        ("CartPole-v1", 500, 500, 475, 2),
+        ("MountainCar-v0", 200, -110, -110, 3),
+        ("Acrobot-v1", 500, -100, -100, 3),
     ],
 )
-def test_env_specs_and_horizon_applied(env_id, horizon, threshold, solve_score):
+def test_env_specs_and_horizon_applied(env_id, horizon, threshold, solve_score, num_actions):
     env, params, spec = make_env(env_id)
     assert (spec.horizon, spec.threshold, spec.solve_score) == (horizon, threshold, solve_score)
     assert params.max_steps_in_episode == horizon
+    assert spec.action_space == "discrete" and spec.num_actions == num_actions
+    assert env.action_space(params).n == num_actions
+    assert spec.gymnasium_id == env_id  # the built-in ids are Gymnasium's
+    _, made = spec.make()
+    assert made.max_steps_in_episode == horizon
+
+
+def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_lists(
+    monkeypatch,
+):
+    monkeypatch.setattr(envs, "ENV_SPECS", dict(ENV_SPECS))
+    spec = register_env(
+        EnvSpec(
+            "ShortPole-v0",
+            None,
+            50,
+            50.0,
+            45.0,
+            "CartPole, 50-step limit, built by its own factory",
+            num_actions=2,
+            factory=lambda: gymnax.make("CartPole-v1"),
+        )
+    )
+    assert spec.gymnasium_id is None
+    env, params, got = make_env("ShortPole-v0")
+    assert got is spec and params.max_steps_in_episode == 50
+    twins = gymnasium_twins()
+    assert spec not in twins and len(twins) == len(envs.ENV_SPECS) - 1
+    _, lengths = jax.jit(lambda k: episode_returns(env, params, balancing_policy, k, 50, 4))(
+        jax.random.PRNGKey(0)
+    )
+    np.testing.assert_array_equal(lengths, 50)
+    with pytest.raises(EvoacError, match="already registered"):
+        register_env(spec)
+    assert register_env(spec, replace=True) is spec
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"num_actions": None}, "needs num_actions"),
+        ({"action_space": "continuous"}, "action space 'continuous'"),
+        ({"gymnax_id": None}, "gymnax_id or a factory"),
+    ],
+)
+def test_env_spec_refuses_what_it_cannot_build(change, message):
+    fields = {
+        "id": "Bad-v0",
+        "gymnax_id": "CartPole-v1",
+        "horizon": 10,
+        "threshold": 1.0,
+        "solve_score": 1.0,
+        "description": "",
+        "num_actions": 2,
+    }
+    with pytest.raises(EvoacError, match=message):
+        EnvSpec(**(fields | change))
 
 
 def test_unknown_env_id_raises_one_line_error_listing_valid_ids():
@@ -216,6 +279,53 @@ def gymnasium_cartpole():
 def set_state(env_state, values):
     x, x_dot, theta, theta_dot = (jnp.float32(v) for v in values)
     return env_state.replace(x=x, x_dot=x_dot, theta=theta, theta_dot=theta_dot)
+
+
+# Gymnasium keeps the state of these envs in `env.unwrapped.state`, an array in this order of
+# the gymnax state's fields; a new env with a twin adds its line.
+GYMNASIUM_STATE_FIELDS = {
+    "CartPole-v1": ("x", "x_dot", "theta", "theta_dot"),
+    "MountainCar-v0": ("position", "velocity"),
+    "Acrobot-v1": ("joint_angle1", "joint_angle2", "velocity_1", "velocity_2"),
+}
+
+
+@pytest.mark.parametrize("spec", gymnasium_twins(), ids=lambda spec: spec.id)
+def test_reset_and_step_match_the_gymnasium_twin_from_the_same_state(spec):
+    env, params, _ = make_env(spec.id)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # CartPole-v0 is "out of date" there
+        twin = gymnasium.make(spec.gymnasium_id)
+    assert twin.spec.max_episode_steps == spec.horizon
+    assert twin.action_space.n == spec.num_actions
+    assert twin.observation_space.shape == env.observation_space(params).shape
+    fields = GYMNASIUM_STATE_FIELDS[spec.gymnax_id]
+    _, template = env.reset_env(jax.random.PRNGKey(0), params)
+
+    @jax.jit
+    def observe_and_step(values, action):
+        state = template.replace(**{f: values[i] for i, f in enumerate(fields)})
+        obs, _, reward, terminated, _ = env.step_env(jax.random.PRNGKey(0), state, action, params)
+        return env.get_obs(state, params), obs, reward, terminated
+
+    gym = twin.unwrapped
+    rng = np.random.default_rng(0)
+    steps = 0
+    for seed in range(4):
+        g_obs, _ = gym.reset(seed=seed)
+        for _ in range(60):
+            action = int(rng.integers(spec.num_actions))
+            values = jnp.asarray(np.asarray(gym.state, np.float64), jnp.float32)
+            start_obs, obs, reward, terminated = observe_and_step(values, action)
+            np.testing.assert_allclose(start_obs, g_obs, rtol=1e-5, atol=1e-6)
+            g_obs, g_reward, g_terminated, _, _ = gym.step(action)
+            np.testing.assert_allclose(obs, g_obs, rtol=1e-4, atol=1e-5)
+            assert float(reward) == g_reward and bool(terminated) == g_terminated
+            steps += 1
+            if g_terminated:
+                break
+    twin.close()
+    assert steps > 60
 
 
 def test_cartpole_single_step_matches_gymnasium(cartpole):

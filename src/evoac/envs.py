@@ -1,7 +1,9 @@
-"""Environments: ids, horizons, thresholds, and whole-episode rollouts.
+"""Environments: specs (id, factory, action space, horizon, thresholds, Gymnasium twin) and
+whole-episode rollouts.
 
-Ids match Gymnasium's so a policy trained here can be checked there. `CartPole-v0` is gymnax
-CartPole with a 200-step limit: the paper's task.
+An `EnvSpec` builds its env (`spec.make()`, gymnax-interface) and says whether a Gymnasium
+twin exists; the built-in ids are Gymnasium's, so a policy trained here can be checked there.
+`CartPole-v0` is gymnax CartPole with a 200-step limit: the paper's task.
 
 A rollout steps one episode in a `while_loop` that stops as soon as the episode, or under
 `vmap` every episode of the batch, has ended: the masked tail after the longest episode is
@@ -21,7 +23,7 @@ import importlib.util
 import sys
 import types
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 
@@ -59,12 +61,20 @@ class EvoacError(ValueError):
     """Bad user input; the CLI prints its message on one line and exits 2."""
 
 
+ACTION_SPACES = ("discrete",)
+"""Action spaces an `EnvSpec` may declare; "continuous" joins when a Gaussian policy does."""
+
+EnvFactory = Callable[[], tuple[Any, Any]]
+"""`factory() -> (env, env_params)`: a gymnax-interface env and its default parameters."""
+
+
 @dataclass(frozen=True)
 class EnvSpec:
-    """What the rest of evoac needs to know about one environment id."""
+    """What the rest of evoac needs to know about one environment id, and how to build it."""
 
     id: str
-    gymnax_id: str
+    gymnax_id: str | None
+    """What `gymnax.make` builds, unless `factory` is given (then None is allowed)."""
     horizon: int
     threshold: float
     """First-hit threshold: a training episode return at or above it counts as a hit."""
@@ -76,6 +86,31 @@ class EnvSpec:
     evaluation. MountainCar's returns spread widely (std about 15), so a policy that passes
     one 100-episode evaluation is often only lucky on it: its mean on other start states is
     below the solve score (benchmarks of the mountaincar presets, README)."""
+    action_space: str = "discrete"
+    """One of `ACTION_SPACES`."""
+    num_actions: int | None = None
+    """Number of actions of a discrete action space (required there)."""
+    gymnasium_id: str | None = None
+    """The id to `gymnasium.make` for the same environment with the same horizon, or None
+    where no Gymnasium twin exists (no host evaluation, no parity test)."""
+    factory: EnvFactory | None = field(default=None, compare=False, repr=False)
+    """Builds the env instead of `gymnax.make(gymnax_id)` (a user's own JAX env)."""
+
+    def __post_init__(self) -> None:
+        if self.action_space not in ACTION_SPACES:
+            raise EvoacError(
+                f"environment {self.id!r}: action space {self.action_space!r} is not one of "
+                f"{', '.join(ACTION_SPACES)}"
+            )
+        if self.action_space == "discrete" and not (self.num_actions or 0) > 0:
+            raise EvoacError(f"environment {self.id!r}: a discrete action space needs num_actions")
+        if self.factory is None and self.gymnax_id is None:
+            raise EvoacError(f"environment {self.id!r}: give a gymnax_id or a factory")
+
+    def make(self) -> tuple[Any, Any]:
+        """Return `(env, env_params)` with this spec's horizon applied."""
+        env, params = self.factory() if self.factory is not None else gymnax.make(self.gymnax_id)
+        return env, params.replace(max_steps_in_episode=self.horizon)
 
 
 ENV_SPECS: dict[str, EnvSpec] = {
@@ -88,8 +123,19 @@ ENV_SPECS: dict[str, EnvSpec] = {
             200.0,
             195.0,
             "CartPole, 200-step limit (the paper's)",
+            num_actions=2,
+            gymnasium_id="CartPole-v0",
         ),
-        EnvSpec("CartPole-v1", "CartPole-v1", 500, 500.0, 475.0, "CartPole, 500-step limit"),
+        EnvSpec(
+            "CartPole-v1",
+            "CartPole-v1",
+            500,
+            500.0,
+            475.0,
+            "CartPole, 500-step limit",
+            num_actions=2,
+            gymnasium_id="CartPole-v1",
+        ),
         EnvSpec(
             "MountainCar-v0",
             "MountainCar-v0",
@@ -98,10 +144,34 @@ ENV_SPECS: dict[str, EnvSpec] = {
             -110.0,
             "MountainCar, sparse reward",
             confirm_episodes=500,
+            num_actions=3,
+            gymnasium_id="MountainCar-v0",
         ),
-        EnvSpec("Acrobot-v1", "Acrobot-v1", 500, -100.0, -100.0, "Acrobot, swing-up"),
+        EnvSpec(
+            "Acrobot-v1",
+            "Acrobot-v1",
+            500,
+            -100.0,
+            -100.0,
+            "Acrobot, swing-up",
+            num_actions=3,
+            gymnasium_id="Acrobot-v1",
+        ),
     )
 }
+
+
+def register_env(spec: EnvSpec, *, replace: bool = False) -> EnvSpec:
+    """Add `spec` to `ENV_SPECS` under `spec.id` (an existing id only with `replace`)."""
+    if spec.id in ENV_SPECS and not replace:
+        raise EvoacError(f"environment {spec.id!r} is already registered")
+    ENV_SPECS[spec.id] = spec
+    return spec
+
+
+def gymnasium_twins() -> list[EnvSpec]:
+    """The registered specs that have a Gymnasium twin (`gymnasium_id` set)."""
+    return [spec for spec in ENV_SPECS.values() if spec.gymnasium_id is not None]
 
 
 def get_env_spec(env_id: str) -> EnvSpec:
@@ -112,11 +182,9 @@ def get_env_spec(env_id: str) -> EnvSpec:
 
 
 def make_env(env_id: str) -> tuple[Any, Any, EnvSpec]:
-    """Return `(gymnax_env, env_params, spec)`, with the horizon of `env_id` applied."""
+    """Return `(env, env_params, spec)`: `spec.make()` of `env_id`, its horizon applied."""
     spec = get_env_spec(env_id)
-    env, params = gymnax.make(spec.gymnax_id)
-    params = params.replace(max_steps_in_episode=spec.horizon)
-    return env, params, spec
+    return (*spec.make(), spec)
 
 
 def env_dims(env: Any, env_params: Any) -> tuple[int, int]:
