@@ -1,5 +1,7 @@
-"""Environment specs, masked whole-episode rollouts, and parity with the Gymnasium twins."""
+"""Environment specs, masked whole-episode rollouts (pinned to a plain masked scan), and
+parity with the Gymnasium twins."""
 
+import itertools
 import subprocess
 import sys
 import warnings
@@ -17,6 +19,8 @@ from evoac.envs import (
     QUEUE_BLOCK,
     EnvSpec,
     EvoacError,
+    _any_lane,
+    _write_row,
     episode_returns,
     get_env_spec,
     gymnasium_twins,
@@ -265,6 +269,167 @@ def test_queued_episodes_of_a_vmapped_batch_share_one_queue_and_stay_apart(cartp
     for m in range(members):
         alone = one_at_a_time(cartpole, shared, split(keys)[m], spec.horizon)[0]
         np.testing.assert_array_equal(np.asarray(returns[m]), alone)
+
+
+# ---- the optimised rollouts against a plain masked scan -------------------------------------
+
+
+def plain_episode(env, env_params, policy, key, horizon):
+    """`(return, length)` of one episode as a plain masked `lax.scan` over the whole horizon:
+    the reference the while-loop, queued and custom-vmap rollouts must equal.
+
+    The keys are the rollouts' documented ones: reset and run keys split from `key`, the run
+    key split into policy and environment keys, and step `t` folding `t` into each.
+    """
+    reset_key, run_key = jax.random.split(key)
+    policy_key, env_key = jax.random.split(run_key)
+    obs, state = env.reset_env(reset_key, env_params)
+
+    def step(carry, t):
+        obs, state, done, ret, length = carry
+        action = policy(obs, jax.random.fold_in(policy_key, t))
+        obs, state, reward, terminated, _ = env.step_env(
+            jax.random.fold_in(env_key, t), state, action, env_params
+        )
+        ret = ret + jnp.where(done, 0.0, reward)
+        length = length + (~done).astype(jnp.int32)
+        done = done | terminated | env.is_truncated(state, env_params)
+        return (obs, state, done, ret, length), None
+
+    init = (obs, state, jnp.bool_(False), jnp.float32(0.0), jnp.int32(0))
+    return jax.lax.scan(step, init, jnp.arange(horizon))[0][3:]
+
+
+def plain_candidates(env_tuple, params, keys, horizon):
+    """Each candidate's episode run alone (a Python loop over one jitted plain scan)."""
+    env, env_params, _ = env_tuple
+    one = jax.jit(
+        lambda p, k: plain_episode(
+            env, env_params, lambda o, pk: mixed_policy(p, o, pk), k, horizon
+        )
+    )
+    rows = [one(jax.tree.map(lambda x, i=i: x[i], params), keys[i]) for i in range(len(keys))]
+    return np.asarray([r for r, _ in rows]), np.asarray([n for _, n in rows])
+
+
+@pytest.mark.parametrize(
+    "env_id,num_episodes,horizon",
+    [("CartPole-v0", 60, 200), ("CartPole-v0", 40, 37), ("MountainCar-v0", 30, 200)],
+)
+def test_queued_episode_returns_equal_each_candidate_run_alone_in_a_plain_scan(
+    env_id, num_episodes, horizon
+):
+    env_tuple = make_env(env_id)
+    env, env_params, _ = env_tuple
+    params = mixed_population(num_episodes, seed=num_episodes, env_id=env_id)
+    keys = jax.random.split(jax.random.PRNGKey(4), num_episodes)
+    want_returns, want_lengths = plain_candidates(env_tuple, params, keys, horizon)
+    run = jax.jit(
+        lambda p, k: queued_episode_returns(env, env_params, mixed_policy, p, k, horizon, lanes=3)
+    )
+    returns, lengths = jax.tree.map(np.asarray, run(params, keys))
+    np.testing.assert_array_equal(lengths, want_lengths)
+    np.testing.assert_array_equal(returns, want_returns)
+    assert (lengths == horizon).any() and (lengths < horizon).any()
+
+
+def test_queued_episode_returns_under_vmap_and_nested_vmap_equal_a_plain_scan(cartpole):
+    env, env_params, spec = cartpole
+    outer, inner, per_member = 2, 2, 10
+    n = outer * inner * per_member
+    params = mixed_population(n, seed=11)
+    keys = jax.random.split(jax.random.PRNGKey(5), n)
+    want = plain_candidates(cartpole, params, keys, spec.horizon)
+
+    def queue(p, k):
+        return queued_episode_returns(env, env_params, mixed_policy, p, k, spec.horizon, lanes=2)
+
+    for shape, run in (
+        ((outer * inner, per_member), jax.vmap(queue)),
+        ((outer, inner, per_member), jax.vmap(jax.vmap(queue))),
+    ):
+        split = lambda x, shape=shape: x.reshape(*shape, *x.shape[1:])  # noqa: E731
+        got = jax.jit(run)(jax.tree.map(split, params), split(keys))
+        for g, w in zip(got, want, strict=True):
+            assert g.shape == shape
+            np.testing.assert_array_equal(np.asarray(g).reshape(-1), w)
+
+
+@pytest.mark.parametrize("policy", [random_policy, balancing_policy])
+def test_rollout_and_episode_returns_equal_a_plain_scan(cartpole, policy):
+    env, env_params, _ = cartpole
+    horizon, n = 230, 12  # past the 200-step limit: the balancing policy is truncated
+    key = jax.random.PRNGKey(6)
+    one = jax.jit(lambda k: plain_episode(env, env_params, policy, k, horizon))
+    want = [one(k) for k in jax.random.split(key, n)]
+    want_returns = np.asarray([r for r, _ in want])
+    want_lengths = np.asarray([length for _, length in want])
+    returns, lengths = jax.jit(lambda k: episode_returns(env, env_params, policy, k, horizon, n))(
+        key
+    )
+    np.testing.assert_array_equal(lengths, want_lengths)
+    np.testing.assert_array_equal(returns, want_returns)
+    traj = batch_rollout(cartpole, policy, horizon, n, seed=6)
+    np.testing.assert_array_equal(traj.valid.sum(-1), want_lengths)
+    np.testing.assert_array_equal(traj.rewards.sum(-1), want_returns)
+
+
+def test_any_lane_equals_jnp_any_over_the_lanes_it_is_vmapped_over():
+    rng = np.random.default_rng(0)
+    patterns = [np.zeros((3, 4), bool), np.eye(3, 4, dtype=bool)[:1].repeat(3, 0)]
+    patterns += [rng.random((3, 4)) < p for p in (0.05, 0.5)]
+    patterns.append(np.zeros((3, 4), bool))
+    patterns[-1][2, 3] = True
+    for x in map(jnp.asarray, patterns):
+        for row in x:  # unbatched: the value itself
+            assert bool(jax.jit(_any_lane)(row[0])) == bool(row[0])
+            np.testing.assert_array_equal(jax.jit(jax.vmap(_any_lane))(row), jnp.any(row))
+        np.testing.assert_array_equal(
+            jax.jit(jax.vmap(jax.vmap(_any_lane)))(x), jnp.full(x.shape, jnp.any(x))
+        )
+        # an unbatched argument under vmap stays the value itself
+        got = jax.vmap(lambda _, v=x[0, 0]: _any_lane(v))(jnp.arange(3))
+        np.testing.assert_array_equal(got, x[0, 0])
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_write_row_equals_at_set_alone_and_under_vmap(axis):
+    rng = np.random.default_rng(axis)
+    shape, lanes = (4, 5), 3
+    where = (slice(None),) * axis
+
+    def plain(buffer, row, t):
+        return buffer.at[(*where, t)].set(row)
+
+    buffer = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    row = jnp.asarray(rng.normal(size=shape[:axis] + shape[axis + 1 :]), jnp.float32)
+    t = jnp.int32(2)
+    np.testing.assert_array_equal(jax.jit(_write_row(axis))(buffer, row, t), plain(buffer, row, t))
+
+    batched = {
+        "buffer": jnp.asarray(rng.normal(size=(lanes, *shape)), jnp.float32),
+        "row": jnp.asarray(rng.normal(size=(lanes, *row.shape)), jnp.float32),
+        "t": jnp.asarray([0, 3, 1], jnp.int32),
+    }
+    alone = {"buffer": buffer, "row": row, "t": t}
+    for in_axes in itertools.product((0, None), repeat=3):
+        if in_axes == (None, None, None):
+            continue
+        args = [batched[k] if a == 0 else alone[k] for k, a in zip(alone, in_axes, strict=True)]
+        got = jax.jit(jax.vmap(_write_row(axis), in_axes))(*args)
+        np.testing.assert_array_equal(got, jax.vmap(plain, in_axes)(*args))
+
+    # nested: an outer batch around lanes that share the step counter (the rollout's case)
+    nested = jnp.asarray(rng.normal(size=(2, lanes, *shape)), jnp.float32)
+    rows = jnp.asarray(rng.normal(size=(2, lanes, *row.shape)), jnp.float32)
+    for t_axes in ((None, None), (0, None)):
+        ts = jnp.asarray([1, 3], jnp.int32) if t_axes[0] == 0 else t
+
+        def twice(fn, t_axes=t_axes):
+            return jax.vmap(jax.vmap(fn, (0, 0, t_axes[1])), (0, 0, t_axes[0]))
+
+        got = jax.jit(twice(_write_row(axis)))(nested, rows, ts)
+        np.testing.assert_array_equal(got, twice(plain)(nested, rows, ts))
 
 
 # ---- parity with Gymnasium ------------------------------------------------------------------
