@@ -4,8 +4,8 @@
     python benchmarks/ea2c_step.py --generations 0,12 # untrained, and 12 generations on
 
 ea2c's ratio to its ceiling (`throughput.py`) is set by one A2C step of its population, run
-about 5,000 times per device in a 100-seed run: a rollout of every learner's episode side by
-side (to the longest of them) and one vmapped update. For each of `--generations`, this script
+several times a generation on every device: a rollout of every learner's episode side by side
+(to the longest of them) and one vmapped update. For each of `--generations`, this script
 trains one seed for that many generations (the episodes lengthen as it learns), then times,
 with a copy of that work on every CPU device at once (as a run keeps them all busy), each the
 fastest of 5 repeats of `--calls` calls of a program that runs it 20 times in a loop:
@@ -18,10 +18,9 @@ fastest of 5 repeats of `--calls` calls of a program that runs it 20 times in a 
 
 and prints the ratio a run of such steps would have to its ceiling, what it would be with no
 update at all, and the update's time that would make it 40%. A whole run mixes the short
-episodes of its first generations with long ones: over 5,000 episodes they average about 130
-of 200 steps, and the longest of a step's 50 averages 179 (it is 200 in 72% of the steps; 20
-seeds), so a run's ratio is below that of a late step. Timings move 10% between runs on a
-shared machine: compare within a run.
+episodes of its first generations with long ones, and its steps wait for the longest of their
+episodes, so a run's ratio is below that of a late step (`LOG.md`, eighth pass, measures how
+far). Timings move between runs on a shared machine: compare within a run.
 """
 
 from __future__ import annotations
