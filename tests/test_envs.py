@@ -1,22 +1,32 @@
-"""Environment ids, masked whole-episode rollouts, and gymnax / Gymnasium CartPole parity."""
+"""Environment specs, masked whole-episode rollouts (pinned to a plain masked scan), and
+parity with the Gymnasium twins."""
 
+import itertools
 import subprocess
 import sys
+import warnings
 
 import gymnasium
+import gymnax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evoac import envs
 from evoac.envs import (
     ENV_SPECS,
     QUEUE_BLOCK,
+    EnvSpec,
     EvoacError,
+    _any_lane,
+    _write_row,
     episode_returns,
     get_env_spec,
+    gymnasium_twins,
     make_env,
     queued_episode_returns,
+    register_env,
     rollout,
 )
 
@@ -38,18 +48,75 @@ def batch_rollout(env_tuple, policy, horizon, num_episodes, seed=0):
 
 
 @pytest.mark.parametrize(
-    ("env_id", "horizon", "threshold", "solve_score"),
+    ("env_id", "horizon", "threshold", "solve_score", "num_actions"),
     [
-        ("CartPole-v0", 200, 200, 195),
-        ("CartPole-v1", 500, 500, 475),
-        ("MountainCar-v0", 200, -110, -110),
-        ("Acrobot-v1", 500, -100, -100),
+        ("CartPole-v0", 200, 200, 195, 2),
+        ("CartPole-v1", 500, 500, 475, 2),
+        ("MountainCar-v0", 200, -110, -110, 3),
+        ("Acrobot-v1", 500, -100, -100, 3),
     ],
 )
-def test_env_specs_and_horizon_applied(env_id, horizon, threshold, solve_score):
+def test_env_specs_and_horizon_applied(env_id, horizon, threshold, solve_score, num_actions):
     env, params, spec = make_env(env_id)
     assert (spec.horizon, spec.threshold, spec.solve_score) == (horizon, threshold, solve_score)
     assert params.max_steps_in_episode == horizon
+    assert spec.action_space == "discrete" and spec.num_actions == num_actions
+    assert env.action_space(params).n == num_actions
+    assert spec.gymnasium_id == env_id  # the built-in ids are Gymnasium's
+    _, made = spec.make()
+    assert made.max_steps_in_episode == horizon
+
+
+def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_lists(
+    monkeypatch,
+):
+    monkeypatch.setattr(envs, "ENV_SPECS", dict(ENV_SPECS))
+    spec = register_env(
+        EnvSpec(
+            "ShortPole-v0",
+            None,
+            50,
+            50.0,
+            45.0,
+            "CartPole, 50-step limit, built by its own factory",
+            num_actions=2,
+            factory=lambda: gymnax.make("CartPole-v1"),
+        )
+    )
+    assert spec.gymnasium_id is None
+    env, params, got = make_env("ShortPole-v0")
+    assert got is spec and params.max_steps_in_episode == 50
+    twins = gymnasium_twins()
+    assert spec not in twins and len(twins) == len(envs.ENV_SPECS) - 1
+    _, lengths = jax.jit(lambda k: episode_returns(env, params, balancing_policy, k, 50, 4))(
+        jax.random.PRNGKey(0)
+    )
+    np.testing.assert_array_equal(lengths, 50)
+    with pytest.raises(EvoacError, match="already registered"):
+        register_env(spec)
+    assert register_env(spec, replace=True) is spec
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"num_actions": None}, "needs num_actions"),
+        ({"action_space": "continuous"}, "action space 'continuous'"),
+        ({"gymnax_id": None}, "gymnax_id or a factory"),
+    ],
+)
+def test_env_spec_refuses_what_it_cannot_build(change, message):
+    fields = {
+        "id": "Bad-v0",
+        "gymnax_id": "CartPole-v1",
+        "horizon": 10,
+        "threshold": 1.0,
+        "solve_score": 1.0,
+        "description": "",
+        "num_actions": 2,
+    }
+    with pytest.raises(EvoacError, match=message):
+        EnvSpec(**(fields | change))
 
 
 def test_unknown_env_id_raises_one_line_error_listing_valid_ids():
@@ -204,6 +271,167 @@ def test_queued_episodes_of_a_vmapped_batch_share_one_queue_and_stay_apart(cartp
         np.testing.assert_array_equal(np.asarray(returns[m]), alone)
 
 
+# ---- the optimised rollouts against a plain masked scan -------------------------------------
+
+
+def plain_episode(env, env_params, policy, key, horizon):
+    """`(return, length)` of one episode as a plain masked `lax.scan` over the whole horizon:
+    the reference the while-loop, queued and custom-vmap rollouts must equal.
+
+    The keys are the rollouts' documented ones: reset and run keys split from `key`, the run
+    key split into policy and environment keys, and step `t` folding `t` into each.
+    """
+    reset_key, run_key = jax.random.split(key)
+    policy_key, env_key = jax.random.split(run_key)
+    obs, state = env.reset_env(reset_key, env_params)
+
+    def step(carry, t):
+        obs, state, done, ret, length = carry
+        action = policy(obs, jax.random.fold_in(policy_key, t))
+        obs, state, reward, terminated, _ = env.step_env(
+            jax.random.fold_in(env_key, t), state, action, env_params
+        )
+        ret = ret + jnp.where(done, 0.0, reward)
+        length = length + (~done).astype(jnp.int32)
+        done = done | terminated | env.is_truncated(state, env_params)
+        return (obs, state, done, ret, length), None
+
+    init = (obs, state, jnp.bool_(False), jnp.float32(0.0), jnp.int32(0))
+    return jax.lax.scan(step, init, jnp.arange(horizon))[0][3:]
+
+
+def plain_candidates(env_tuple, params, keys, horizon):
+    """Each candidate's episode run alone (a Python loop over one jitted plain scan)."""
+    env, env_params, _ = env_tuple
+    one = jax.jit(
+        lambda p, k: plain_episode(
+            env, env_params, lambda o, pk: mixed_policy(p, o, pk), k, horizon
+        )
+    )
+    rows = [one(jax.tree.map(lambda x, i=i: x[i], params), keys[i]) for i in range(len(keys))]
+    return np.asarray([r for r, _ in rows]), np.asarray([n for _, n in rows])
+
+
+@pytest.mark.parametrize(
+    "env_id,num_episodes,horizon",
+    [("CartPole-v0", 60, 200), ("CartPole-v0", 40, 37), ("MountainCar-v0", 30, 200)],
+)
+def test_queued_episode_returns_equal_each_candidate_run_alone_in_a_plain_scan(
+    env_id, num_episodes, horizon
+):
+    env_tuple = make_env(env_id)
+    env, env_params, _ = env_tuple
+    params = mixed_population(num_episodes, seed=num_episodes, env_id=env_id)
+    keys = jax.random.split(jax.random.PRNGKey(4), num_episodes)
+    want_returns, want_lengths = plain_candidates(env_tuple, params, keys, horizon)
+    run = jax.jit(
+        lambda p, k: queued_episode_returns(env, env_params, mixed_policy, p, k, horizon, lanes=3)
+    )
+    returns, lengths = jax.tree.map(np.asarray, run(params, keys))
+    np.testing.assert_array_equal(lengths, want_lengths)
+    np.testing.assert_array_equal(returns, want_returns)
+    assert (lengths == horizon).any() and (lengths < horizon).any()
+
+
+def test_queued_episode_returns_under_vmap_and_nested_vmap_equal_a_plain_scan(cartpole):
+    env, env_params, spec = cartpole
+    outer, inner, per_member = 2, 2, 10
+    n = outer * inner * per_member
+    params = mixed_population(n, seed=11)
+    keys = jax.random.split(jax.random.PRNGKey(5), n)
+    want = plain_candidates(cartpole, params, keys, spec.horizon)
+
+    def queue(p, k):
+        return queued_episode_returns(env, env_params, mixed_policy, p, k, spec.horizon, lanes=2)
+
+    for shape, run in (
+        ((outer * inner, per_member), jax.vmap(queue)),
+        ((outer, inner, per_member), jax.vmap(jax.vmap(queue))),
+    ):
+        split = lambda x, shape=shape: x.reshape(*shape, *x.shape[1:])  # noqa: E731
+        got = jax.jit(run)(jax.tree.map(split, params), split(keys))
+        for g, w in zip(got, want, strict=True):
+            assert g.shape == shape
+            np.testing.assert_array_equal(np.asarray(g).reshape(-1), w)
+
+
+@pytest.mark.parametrize("policy", [random_policy, balancing_policy])
+def test_rollout_and_episode_returns_equal_a_plain_scan(cartpole, policy):
+    env, env_params, _ = cartpole
+    horizon, n = 230, 12  # past the 200-step limit: the balancing policy is truncated
+    key = jax.random.PRNGKey(6)
+    one = jax.jit(lambda k: plain_episode(env, env_params, policy, k, horizon))
+    want = [one(k) for k in jax.random.split(key, n)]
+    want_returns = np.asarray([r for r, _ in want])
+    want_lengths = np.asarray([length for _, length in want])
+    returns, lengths = jax.jit(lambda k: episode_returns(env, env_params, policy, k, horizon, n))(
+        key
+    )
+    np.testing.assert_array_equal(lengths, want_lengths)
+    np.testing.assert_array_equal(returns, want_returns)
+    traj = batch_rollout(cartpole, policy, horizon, n, seed=6)
+    np.testing.assert_array_equal(traj.valid.sum(-1), want_lengths)
+    np.testing.assert_array_equal(traj.rewards.sum(-1), want_returns)
+
+
+def test_any_lane_equals_jnp_any_over_the_lanes_it_is_vmapped_over():
+    rng = np.random.default_rng(0)
+    patterns = [np.zeros((3, 4), bool), np.eye(3, 4, dtype=bool)[:1].repeat(3, 0)]
+    patterns += [rng.random((3, 4)) < p for p in (0.05, 0.5)]
+    patterns.append(np.zeros((3, 4), bool))
+    patterns[-1][2, 3] = True
+    for x in map(jnp.asarray, patterns):
+        for row in x:  # unbatched: the value itself
+            assert bool(jax.jit(_any_lane)(row[0])) == bool(row[0])
+            np.testing.assert_array_equal(jax.jit(jax.vmap(_any_lane))(row), jnp.any(row))
+        np.testing.assert_array_equal(
+            jax.jit(jax.vmap(jax.vmap(_any_lane)))(x), jnp.full(x.shape, jnp.any(x))
+        )
+        # an unbatched argument under vmap stays the value itself
+        got = jax.vmap(lambda _, v=x[0, 0]: _any_lane(v))(jnp.arange(3))
+        np.testing.assert_array_equal(got, x[0, 0])
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_write_row_equals_at_set_alone_and_under_vmap(axis):
+    rng = np.random.default_rng(axis)
+    shape, lanes = (4, 5), 3
+    where = (slice(None),) * axis
+
+    def plain(buffer, row, t):
+        return buffer.at[(*where, t)].set(row)
+
+    buffer = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    row = jnp.asarray(rng.normal(size=shape[:axis] + shape[axis + 1 :]), jnp.float32)
+    t = jnp.int32(2)
+    np.testing.assert_array_equal(jax.jit(_write_row(axis))(buffer, row, t), plain(buffer, row, t))
+
+    batched = {
+        "buffer": jnp.asarray(rng.normal(size=(lanes, *shape)), jnp.float32),
+        "row": jnp.asarray(rng.normal(size=(lanes, *row.shape)), jnp.float32),
+        "t": jnp.asarray([0, 3, 1], jnp.int32),
+    }
+    alone = {"buffer": buffer, "row": row, "t": t}
+    for in_axes in itertools.product((0, None), repeat=3):
+        if in_axes == (None, None, None):
+            continue
+        args = [batched[k] if a == 0 else alone[k] for k, a in zip(alone, in_axes, strict=True)]
+        got = jax.jit(jax.vmap(_write_row(axis), in_axes))(*args)
+        np.testing.assert_array_equal(got, jax.vmap(plain, in_axes)(*args))
+
+    # nested: an outer batch around lanes that share the step counter (the rollout's case)
+    nested = jnp.asarray(rng.normal(size=(2, lanes, *shape)), jnp.float32)
+    rows = jnp.asarray(rng.normal(size=(2, lanes, *row.shape)), jnp.float32)
+    for t_axes in ((None, None), (0, None)):
+        ts = jnp.asarray([1, 3], jnp.int32) if t_axes[0] == 0 else t
+
+        def twice(fn, t_axes=t_axes):
+            return jax.vmap(jax.vmap(fn, (0, 0, t_axes[1])), (0, 0, t_axes[0]))
+
+        got = jax.jit(twice(_write_row(axis)))(nested, rows, ts)
+        np.testing.assert_array_equal(got, twice(plain)(nested, rows, ts))
+
+
 # ---- parity with Gymnasium ------------------------------------------------------------------
 
 
@@ -216,6 +444,53 @@ def gymnasium_cartpole():
 def set_state(env_state, values):
     x, x_dot, theta, theta_dot = (jnp.float32(v) for v in values)
     return env_state.replace(x=x, x_dot=x_dot, theta=theta, theta_dot=theta_dot)
+
+
+# Gymnasium keeps the state of these envs in `env.unwrapped.state`, an array in this order of
+# the gymnax state's fields; a new env with a twin adds its line.
+GYMNASIUM_STATE_FIELDS = {
+    "CartPole-v1": ("x", "x_dot", "theta", "theta_dot"),
+    "MountainCar-v0": ("position", "velocity"),
+    "Acrobot-v1": ("joint_angle1", "joint_angle2", "velocity_1", "velocity_2"),
+}
+
+
+@pytest.mark.parametrize("spec", gymnasium_twins(), ids=lambda spec: spec.id)
+def test_reset_and_step_match_the_gymnasium_twin_from_the_same_state(spec):
+    env, params, _ = make_env(spec.id)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # CartPole-v0 is "out of date" there
+        twin = gymnasium.make(spec.gymnasium_id)
+    assert twin.spec.max_episode_steps == spec.horizon
+    assert twin.action_space.n == spec.num_actions
+    assert twin.observation_space.shape == env.observation_space(params).shape
+    fields = GYMNASIUM_STATE_FIELDS[spec.gymnax_id]
+    _, template = env.reset_env(jax.random.PRNGKey(0), params)
+
+    @jax.jit
+    def observe_and_step(values, action):
+        state = template.replace(**{f: values[i] for i, f in enumerate(fields)})
+        obs, _, reward, terminated, _ = env.step_env(jax.random.PRNGKey(0), state, action, params)
+        return env.get_obs(state, params), obs, reward, terminated
+
+    gym = twin.unwrapped
+    rng = np.random.default_rng(0)
+    steps = 0
+    for seed in range(4):
+        g_obs, _ = gym.reset(seed=seed)
+        for _ in range(60):
+            action = int(rng.integers(spec.num_actions))
+            values = jnp.asarray(np.asarray(gym.state, np.float64), jnp.float32)
+            start_obs, obs, reward, terminated = observe_and_step(values, action)
+            np.testing.assert_allclose(start_obs, g_obs, rtol=1e-5, atol=1e-6)
+            g_obs, g_reward, g_terminated, _, _ = gym.step(action)
+            np.testing.assert_allclose(obs, g_obs, rtol=1e-4, atol=1e-5)
+            assert float(reward) == g_reward and bool(terminated) == g_terminated
+            steps += 1
+            if g_terminated:
+                break
+    twin.close()
+    assert steps > 60
 
 
 def test_cartpole_single_step_matches_gymnasium(cartpole):
