@@ -42,7 +42,7 @@ def _import_lazily(name: str) -> None:
     """Put off importing `name` until something uses it.
 
     gymnax imports seaborn at start-up only to render Pong; loading it (and the scipy.stats
-    it pulls in) took 0.9 s of every evoac process's 2.7 s of imports. A stand-in takes its
+    it pulls in) took a third of every evoac process's imports. A stand-in takes its
     place until first use; an `import seaborn` after that gets the real module.
     """
     if name not in sys.modules and importlib.util.find_spec(name) is not None:
@@ -412,9 +412,9 @@ def queued_episode_returns(
     Episode `i` acts with `policy(params_i, obs, key)`, where `params_i` is row `i` of every
     leaf of `params`, and is exactly episode `i` of `episode_returns` with `keys[i]` (same
     keys, same steps). Side by side, a batch of episodes lasts as long as its longest: an ES
-    generation of 50 candidates averaging 53 steps ran 200 steps wide. Here each lane runs one
-    episode at a time and, every `QUEUE_BLOCK` steps, the lanes whose episode has ended record
-    it and start the next episodes nobody has started, until all have ended.
+    generation whose candidates mostly fall early still runs the horizon wide. Here each lane
+    runs one episode at a time and, every `QUEUE_BLOCK` steps, the lanes whose episode has
+    ended record it and start the next episodes nobody has started, until all have ended.
 
     Under `vmap` the batch shares one queue (its episodes on `lanes` lanes per member of the
     batch, at least `QUEUE_MIN_LANES`): a group of seeds keeps its lanes busy until all its
@@ -482,8 +482,8 @@ def _run_queue(
         ended = terminated | env.is_truncated(state, env_params) | (t + 1 >= horizon)
         return lane | {"obs": obs, "state": state}, reward, ended
 
-    # Jitted, so that the block's unrolled steps trace and lower it once (0.2 s of vanilla-ea2c's
-    # start-up); XLA inlines the calls, so the program is the same.
+    # Jitted, so that the block's unrolled steps trace and lower it once (shorter start-up);
+    # XLA inlines the calls, so the program is the same.
     lanes_step = jax.jit(jax.vmap(lane_step))
 
     def cond(carry):

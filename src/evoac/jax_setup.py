@@ -33,18 +33,16 @@ SPEED_FLAGS = (
     "--xla_cpu_experimental_ynn_fusion_type=-reduce",
     "--xla_backend_extra_options=-disable-lsr",
 )
-"""XLA CPU flags that make evoac's programs compile or run faster (benchmarks/README.md).
+"""XLA CPU flags that make evoac's programs compile or run faster (measured in
+benchmarks/LOG.md; results bit for bit the same with or without them).
 
-- The legacy loop emitters compile the training programs in about half the time of the newer
-  fusion emitters and run them about as fast; compile time is most of a short run.
+- The legacy loop emitters compile the training programs faster than the newer fusion
+  emitters and run them about as fast; compile time is most of a short run.
 - No LLVM loop strength reduction (`-disable-lsr`): it rewrites only the integer index
-  arithmetic of XLA's loops, yet took a quarter of the CPU time of compiling ea2c's
-  initialisation (its Threefry hashes are long chains of adds) and 7% of its chunk's. Cold
-  start-up 0.4 to 0.8 s shorter for the hybrids, the results bit for bit the same, training as
-  fast.
+  arithmetic of XLA's loops, yet took much of the time of compiling ea2c's initialisation
+  (its Threefry hashes are long chains of adds).
 - No YNNPACK reduce fusions: over the two actions of a policy (log-softmax, entropy) they are
-  slower than XLA's own loops; without them A2C trains 11% faster at 100 seeds and ea2c 14%,
-  the others the same.
+  slower than XLA's own loops.
 """
 
 TESTED_JAXLIB = ((0, 10),)

@@ -52,7 +52,7 @@ def enable_compilation_cache() -> str | None:
     set in `jax.config` is kept. JAX keys the cache on the program, its compile options and
     the JAX version, so a stale entry is never used. Programs are kept whatever their compile
     time (JAX's default keeps only those over a second, which left out the initialisation,
-    0.7 s to compile in every process). Returns the directory in use, if any.
+    compiled again in every process). Returns the directory in use, if any.
     """
     current = jax.config.jax_compilation_cache_dir
     if current:
@@ -180,9 +180,9 @@ class Trainer(Program):
         both were compiled before).
 
         The chunk is traced and lowered first (Python, one core), then XLA compiles it in a
-        thread while this one builds the initialisation (0.5 to 1 s to compile cold): XLA's
-        HLO passes run on one core, so the initialisation's compile takes the other; beside
-        the tracing it slowed the tracing instead (benchmarks/README.md)."""
+        thread while this one builds the initialisation: XLA's HLO passes run on one core, so
+        the initialisation's compile takes the other; beside the tracing it slowed the
+        tracing instead (benchmarks/LOG.md)."""
         begin = time.perf_counter()
         compiled, lowered = self._lower_unless_compiled(self.abstract_carries())
         with ThreadPoolExecutor(max_workers=1) as pool:

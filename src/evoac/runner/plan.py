@@ -81,9 +81,8 @@ def split_devices(num_seeds: int, requested: int = 0) -> int:
 GROUP_EPISODES = 64
 """Parallel training episodes a device steps side by side, by default (see `seed_group_size`)."""
 EVAL_GROUP_EPISODES = 500
-"""The same for evaluation episodes: rollouts alone, which run best about this wide (es-best at
-100 seeds with the default evaluation: 11.0 s steady with groups of 5 seeds' 100 episodes, 11.3 s
-with all 50 of a device's seeds together, 13.9 s one seed at a time)."""
+"""The same for evaluation episodes: rollouts alone, which ran best about this wide (faster
+than all of a device's seeds together or one seed at a time; benchmarks/LOG.md)."""
 
 
 def seed_group_size(
@@ -94,12 +93,11 @@ def seed_group_size(
     Wide batches are slow on a CPU: an A2C update over 2,500 learners' padded episodes streams
     tensors of 64 MB (many times the cache) through every layer, and a rollout steps until the
     longest of all its episodes has ended. A small group keeps its tensors in cache and stops
-    at its own longest episode: at 100 seeds (50 per device), ea2c trains 1.7x as fast one
-    seed (50 learners) at a time as with all 50 seeds side by side; a2c, one episode per
-    seed, is fastest with all its seeds together. Queued ES candidates (`ES.lanes`) count as
-    no parallel episodes: a queue never waits for its longest episode, so all of a device's
-    seeds share one (es and es-best train alike in groups of 10 or 50 seeds, vanilla-ea2c
-    10% faster in one group of 50, which also compiles 0.5 s faster: no loop over groups).
+    at its own longest episode: ea2c trains faster one seed (50 learners) at a time than with
+    all of a device's seeds side by side; a2c, one episode per seed, is fastest with all its
+    seeds together. Queued ES candidates (`ES.lanes`) count as no parallel episodes: a queue
+    never waits for its longest episode, so all of a device's seeds share one (one group also
+    compiles faster: no loop over groups). The measurements are in benchmarks/LOG.md.
     `requested` 0 takes the largest divisor of the device's seeds with at most `target`
     parallel episodes (at least one seed). Training and evaluation are grouped
     apart (`seed_group`, `eval_group` of a `Trainer`). Results depend on the grouping only
