@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from evoac.algorithm import EXPLORE_NOVELTY_MEAN
 from evoac.config import option
 from evoac.envs import PolicyFn, rollout
 
@@ -65,7 +66,8 @@ class NoveltySettings:
 
 @dataclass(frozen=True)
 class ExplorationSettings(NoveltySettings, ObsNormSettings):
-    """Every exploration option; `ESSettings` and `EA2CConfig` include these fields."""
+    """Every exploration option; `ESSettings` includes these fields, `EA2CConfig` the novelty ones
+    (its observation normalisation is its learner's)."""
 
 
 # ---- running observation statistics -------------------------------------------------------
@@ -305,4 +307,4 @@ class NoveltySearch:
         fitness, archive, novelties = novelty_fitness(
             archive, returns, descriptors, self.weight, self.k
         )
-        return fitness, archive, {"explore/novelty_mean": novelties.mean()}
+        return fitness, archive, {EXPLORE_NOVELTY_MEAN: novelties.mean()}
