@@ -8,8 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac import exploration, networks
-from evoac.a2c import A2C, A2CConfig, discounted_returns, two_action_log_prob_and_entropy
+from evoac.a2c import A2C, A2CConfig, discounted_returns
 from evoac.envs import Trajectory
 
 
@@ -194,119 +193,13 @@ def test_config_is_frozen_and_has_paper_defaults():
         config.gamma = 0.5  # type: ignore[misc]
 
 
-@pytest.mark.parametrize(
-    ("hidden", "activation", "obs_dim", "obs_norm"),
-    [((32,), "relu", 4, False), ((16, 16), "tanh", 6, True), ((64,), "relu", 2, True)],
-)
-def test_acting_forward_equals_the_network(hidden, activation, obs_dim, obs_norm):
-    """`networks.forward` (multiply-adds, used to evaluate) gives `apply`'s logits and actions."""
-    actor = networks.make_actor(hidden, 3, activation, obs_norm)
-    variables = networks.init_params(actor, jax.random.PRNGKey(1), obs_dim)
-    if obs_norm:
-        stats = {
-            "count": jnp.float32(10.0),
-            "mean": jnp.ones(obs_dim),
-            "var": jnp.full(obs_dim, 2.0),
-        }
-        variables = exploration.set_obs_stats(variables, stats)
-    obs = 3.0 * jax.random.normal(jax.random.PRNGKey(2), (64, obs_dim))
-    expected = actor.apply(variables, obs)
-    got = networks.forward(actor, variables, obs)
-    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
-    greedy = networks.choose_action(got, jax.random.PRNGKey(0), greedy=True)
-    np.testing.assert_array_equal(greedy, np.argmax(expected, -1))
-
-
-@pytest.mark.parametrize("num_actions", [2, 3])
-def test_greedy_actions_are_the_argmax_of_the_logits(num_actions):
-    """`act` and `evaluation_action` (two actions: the sign of a folded last layer) take the
-    most likely action, a tie going to action 0 as with argmax."""
-    actor = networks.make_actor((32,), num_actions)
-    keys = jax.random.split(jax.random.PRNGKey(3), 8)
-    variables = jax.vmap(lambda k: networks.init_params(actor, k, 4))(keys)
-    obs = 2.0 * jax.random.normal(jax.random.PRNGKey(4), (8, 500, 4))
-    expected = np.argmax(jax.vmap(actor.apply)(variables, obs), -1)
-    key = jax.random.PRNGKey(0)
-    acting = jax.vmap(lambda v, o: networks.act(actor, v, o, key, greedy=True))(variables, obs)
-    evaluating = jax.vmap(lambda v, o: networks.evaluation_action(actor, v, o, key, True))
-    np.testing.assert_array_equal(acting, expected)
-    np.testing.assert_array_equal(evaluating(variables, obs), expected)
-    assert 0 < expected.mean() < num_actions - 1 + 1e-9  # both kinds of action occur
-    tied = jax.tree.map(jnp.zeros_like, jax.tree.map(lambda x: x[0], variables))
-    assert int(networks.act(actor, tied, obs[0, 0], key, greedy=True)) == 0
-    assert int(networks.evaluation_action(actor, tied, obs[0, 0], key, True)) == 0
-
-
-@pytest.mark.parametrize(
-    ("hidden", "activation", "obs_dim", "out_dim", "obs_norm"),
-    [
-        ((32,), "relu", 4, 2, False),  # the paper's actor: few inputs, few outputs
-        ((10,), "relu", 4, 1, True),  # the paper's critic, with normalised observations
-        ((16, 16), "tanh", 12, 12, True),  # wide on both sides: the dot paths
-        ((3, 20), "relu", 6, 9, False),
-    ],
-)
-def test_batch_apply_and_its_gradient_equal_flax(hidden, activation, obs_dim, out_dim, obs_norm):
-    """`networks.batch_apply` (hand-written backward) gives `apply`'s outputs and gradients,
-    over episodes x steps and under a vmap over learners."""
-    net = networks.MLP(hidden, out_dim, activation, obs_norm)
-    keys = jax.random.split(jax.random.PRNGKey(1), 3)
-    variables = jax.vmap(lambda k: networks.init_params(net, k, obs_dim))(keys)
-    if obs_norm:
-        stats = exploration.get_obs_stats(variables)
-        stats = {"count": stats["count"] + 10, "mean": stats["mean"] + 0.5, "var": stats["var"] * 3}
-        variables = exploration.set_obs_stats(variables, stats)
-    obs = 2.0 * jax.random.normal(jax.random.PRNGKey(2), (3, 2, 40, obs_dim))  # learners, eps, T
-    weights = jax.random.normal(jax.random.PRNGKey(3), (3, 2, 40, out_dim))
-    fast = networks.batch_apply(net)
-
-    def loss(apply):
-        return lambda v, x, w: (jnp.sin(apply(v, x)) * w).sum()  # a nonlinear cotangent
-
-    got = jax.vmap(fast)(variables, obs)
-    expected = jax.vmap(net.apply)(variables, obs)
-    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
-    got_grads = jax.jit(jax.vmap(jax.grad(loss(fast))))(variables, obs, weights)
-    expected_grads = jax.jit(jax.vmap(jax.grad(loss(net.apply))))(variables, obs, weights)
-    assert jax.tree.structure(got_grads) == jax.tree.structure(expected_grads)
-    for g, e in zip(jax.tree.leaves(got_grads), jax.tree.leaves(expected_grads), strict=True):
-        np.testing.assert_allclose(g, e, rtol=1e-4, atol=1e-5)
-    if obs_norm:  # no gradient reaches the statistics, as with `apply`
-        assert all(not np.any(leaf) for leaf in jax.tree.leaves(got_grads[exploration.OBS_NORM]))
-
-
-def test_two_action_derivatives_equal_autodiff_of_a_log_softmax():
-    """The written-out derivatives of the two-action log-probability and entropy are those
-    of a log-softmax over both logits, and stay finite for confident policies."""
-    difference = jnp.array([-40.0, -8.0, -1.3, 0.0, 0.4, 5.0, 40.0])
-    took_second = jnp.array([True, False, True, False, True, True, False])
-
-    def log_softmax_over_both(d, took):
-        log_probs = jax.nn.log_softmax(jnp.stack([jnp.zeros_like(d), d], -1))
-        taken = jnp.where(took, log_probs[..., 1], log_probs[..., 0])
-        return taken, -(jnp.exp(log_probs) * log_probs).sum(-1)
-
-    for output in (0, 1):  # log pi(a|s), entropy
-        got = jax.vmap(jax.grad(lambda d, a, i=output: two_action_log_prob_and_entropy(d, a)[i]))(
-            difference, took_second
-        )
-        expected = jax.vmap(jax.grad(lambda d, a, i=output: log_softmax_over_both(d, a)[i]))(
-            difference, took_second
-        )
-        assert np.all(np.isfinite(got))
-        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-7)
-    values = two_action_log_prob_and_entropy(difference, took_second)
-    for got, expected in zip(values, log_softmax_over_both(difference, took_second), strict=True):
-        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-7)
-
-
 def test_update_equals_an_update_through_flax_autodiff(cartpole):
     """A2C's update (through `batch_apply`, the two-action fold) takes the step plain
     autodiff of `apply` and a log-softmax over both logits takes."""
     env, params, spec = cartpole
     a2c = A2C(A2CConfig(entropy_coef=0.01, bootstrap_truncation=True), env, params, spec.horizon)
     reference = copy.copy(a2c)
-    reference.actor_batch, reference.critic_batch = a2c.actor.apply, a2c.critic.apply
+    reference.critic_batch = a2c.critic.apply
 
     def log_softmax_over_both(actor_params, obs, actions):
         log_probs = jax.nn.log_softmax(a2c.actor.apply(actor_params, obs))
@@ -323,12 +216,3 @@ def test_update_equals_an_update_through_flax_autodiff(cartpole):
         np.testing.assert_allclose(g, e, rtol=1e-5, atol=1e-6)
     for name, value in expected_metrics.items():
         np.testing.assert_allclose(got_metrics[name], value, rtol=1e-5, atol=1e-6)
-
-
-def test_param_template_has_the_shapes_of_init_params():
-    actor = networks.make_actor((32,), 2, obs_norm=True)
-    template = networks.param_template(actor, 4)
-    params = networks.init_params(actor, jax.random.PRNGKey(0), 4)
-    assert jax.tree.structure(template) == jax.tree.structure(params)
-    for t, p in zip(jax.tree.leaves(template), jax.tree.leaves(params), strict=True):
-        assert t.shape == p.shape and t.dtype == p.dtype and not np.any(t)

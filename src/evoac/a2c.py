@@ -16,7 +16,7 @@ normalised; the actor and critic have separate Adam optimisers; no bootstrap at 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +24,15 @@ import numpy as np
 import optax
 from flax import struct
 
-from evoac import exploration, networks
+from evoac import distributions, exploration, networks
+from evoac.algorithm import (
+    EXPLORE_FINAL_OBS,
+    LOSSES,
+    TRAIN_EPISODES,
+    TRAIN_RETURN_MAX,
+    TRAIN_RETURN_MEAN,
+    TRAIN_STEPS,
+)
 from evoac.config import option
 from evoac.envs import Trajectory, env_dims, rollout
 from evoac.exploration import ObsNormSettings
@@ -78,52 +86,29 @@ def discounted_returns(
     return rewards @ jnp.asarray(discounts.T, dtype=rewards.dtype)
 
 
-@jax.custom_jvp
-def two_action_log_prob_and_entropy(
-    difference: jax.Array, took_second: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """`log pi(a|s)` and the entropy of a two-action policy from its logit difference
-    `d = logit 1 - logit 0`: `log p1 = -softplus(-d)`, `log p0 = -softplus(d)`.
-
-    The derivatives are written out, `d log pi(a) / dd = [a = 1] - p1` and
-    `d entropy / dd = -p1 p0 d`: autodiff of the softplus and sigmoid takes two more
-    exponentials and their guards per step (the largest kernel of an A2C update).
-    """
-    log_p1, log_p0 = -jax.nn.softplus(-difference), -jax.nn.softplus(difference)
-    p1 = jax.nn.sigmoid(difference)
-    entropy = -(p1 * log_p1 + (1.0 - p1) * log_p0)
-    return jnp.where(took_second, log_p1, log_p0), entropy
-
-
-@two_action_log_prob_and_entropy.defjvp
-def _two_action_jvp(primals: tuple, tangents: tuple) -> tuple:
-    difference, took_second = primals
-    outputs = two_action_log_prob_and_entropy(difference, took_second)
-    p1 = jax.nn.sigmoid(difference)
-    d_difference = tangents[0]
-    d_taken = (took_second.astype(p1.dtype) - p1) * d_difference
-    d_entropy = -(p1 * (1.0 - p1) * difference) * d_difference
-    return outputs, (d_taken, d_entropy)
-
-
 class A2C:
-    """A2C learner: static settings here, all changing data in `A2CState`."""
+    """A2C learner (an `evoac.algorithm.Learner`): static settings here, all changing data in
+    `A2CState`; `step` is one update."""
+
+    name: ClassVar[str] = "a2c"
+    config_cls: ClassVar[type] = A2CConfig
 
     def __init__(self, config: A2CConfig, env: Any, env_params: Any, horizon: int):
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, self.num_actions = env_dims(env, env_params)
+        self.distribution = distributions.for_env(env, env_params)
         norm = (config.obs_norm, config.obs_norm_clip)
         self.actor = networks.make_actor(
-            config.actor_hidden, self.num_actions, config.activation, *norm
+            config.actor_hidden, self.distribution.out_dim, config.activation, *norm
         )
         self.critic = networks.make_critic(config.critic_hidden, config.activation, *norm)
         # The update's forward passes (a gradient through flax's `apply` is slower).
-        self.actor_batch = networks.batch_apply(self.actor)
-        self.folded_actor_batch = networks.batch_apply(self.actor.clone(out_dim=1))  # 2 actions
+        self.actor_scores = self.distribution.log_prob_and_entropy_fn(self.actor)
         self.critic_batch = networks.batch_apply(self.critic)
         self.actor_opt = self._optimizer(config.actor_lr)
         self.critic_opt = self._optimizer(config.critic_lr)
+        self.episodes_per_update = config.episodes_per_update
         self.episodes_per_iteration = config.episodes_per_update
         self.parallel_episodes = config.episodes_per_update  # side by side in a rollout
         self.episode_sources = ("a2c_episode",)
@@ -151,11 +136,23 @@ class A2C:
     def policy_params(self, state: A2CState) -> Any:
         return state.actor_params
 
+    def actor_params(self, state: A2CState) -> Any:
+        return state.actor_params
+
+    def with_actor(
+        self, state: A2CState, actor_params: Any, reset_optimizer: bool = False
+    ) -> A2CState:
+        """`state` with its actor replaced; its Adam moments kept unless `reset_optimizer`."""
+        state = state.replace(actor_params=actor_params)
+        if reset_optimizer:
+            state = state.replace(actor_opt_state=self.actor_opt.init(actor_params))
+        return state
+
     def sample_episodes(self, actor_params: Any, key: jax.Array, num_episodes: int) -> Trajectory:
         """`num_episodes` episodes of the stochastic policy, batched on a leading axis."""
 
         def policy(obs, k):
-            return networks.act(self.actor, actor_params, obs, k, greedy=False)
+            return self.distribution.act(self.actor, actor_params, obs, k, greedy=False)
 
         keys = jax.random.split(key, num_episodes)
         return jax.vmap(lambda k: rollout(self.env, self.env_params, policy, k, self.horizon))(keys)
@@ -163,20 +160,9 @@ class A2C:
     def log_prob_and_entropy(
         self, actor_params: Any, obs: jax.Array, actions: jax.Array
     ) -> tuple[jax.Array, jax.Array]:
-        """`log pi(a|s)` of the actions taken, and the policy's entropy, at every step.
-
-        With two actions the softmax depends only on the difference of the two logits, so
-        the actor's last layer folds into one output (`networks.fold_two_actions`) and the
-        probabilities are logistic in it: one sum over the hidden units per step instead of
-        two, in the forward pass and in the backward (the update ran 1.2x as fast).
-        """
-        if self.num_actions == 2:
-            folded = networks.fold_two_actions(self.actor, actor_params)
-            difference = self.folded_actor_batch(folded, obs)[..., 0]  # logit 1 - logit 0
-            return two_action_log_prob_and_entropy(difference, actions == 1)
-        log_probs = jax.nn.log_softmax(self.actor_batch(actor_params, obs))
-        taken = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
-        return taken, -(jnp.exp(log_probs) * log_probs).sum(-1)
+        """`log pi(a|s)` of the actions taken, and the policy's entropy, at every step
+        (through the distribution's fast path: `Categorical.log_prob_and_entropy_fn`)."""
+        return self.actor_scores(actor_params, obs, actions)
 
     def losses(self, actor_params: Any, critic_params: Any, batch: Trajectory) -> tuple:
         cfg = self.config
@@ -229,9 +215,9 @@ class A2C:
             critic_opt_state=critic_opt_state,
         )
         metrics = {
-            "losses/policy": policy_loss,
-            "losses/value": value_loss,
-            "losses/entropy": entropy,
+            LOSSES + "policy": policy_loss,
+            LOSSES + "value": value_loss,
+            LOSSES + "entropy": entropy,
         }
         return new_state, metrics
 
@@ -251,10 +237,10 @@ class A2C:
             state = self.with_obs_stats(state, exploration.update_obs_stats(stats, moments))
         returns = batch.episode_return
         metrics |= {
-            "train/return_mean": returns.mean(),
-            "train/return_max": returns.max(),
-            "train/episodes": jnp.int32(returns.shape[0]),
-            "train/steps": batch.length.sum(),
-            "explore/final_obs": exploration.final_observations(batch.next_obs, batch.valid),
+            TRAIN_RETURN_MEAN: returns.mean(),
+            TRAIN_RETURN_MAX: returns.max(),
+            TRAIN_EPISODES: jnp.int32(returns.shape[0]),
+            TRAIN_STEPS: batch.length.sum(),
+            EXPLORE_FINAL_OBS: exploration.final_observations(batch.next_obs, batch.valid),
         }
         return state, metrics

@@ -19,7 +19,6 @@ from typing import Any
 import jax
 import numpy as np
 
-from evoac import networks
 from evoac.envs import EvoacError, episode_returns, get_env_spec, make_env
 from evoac.policy import Policy, TrainedRun, load_policy, load_run
 from evoac.runner import atomic_write
@@ -83,12 +82,12 @@ def gymnax_returns(
 ) -> np.ndarray:
     """`[seeds, episodes]` returns of every seed's final policy in the training env (gymnax)."""
     env, env_params, spec = make_env(trained.run.env_id)
-    actor = trained.algorithm.actor
+    actor, distribution = trained.algorithm.actor, trained.algorithm.distribution
 
     @jax.jit
     def one_seed(params: Any, key: jax.Array) -> jax.Array:
         def policy(obs, k):
-            return networks.act(actor, params, obs, k, greedy=not stochastic)
+            return distribution.act(actor, params, obs, k, greedy=not stochastic)
 
         return episode_returns(env, env_params, policy, key, spec.horizon, episodes)[0]
 

@@ -1,4 +1,4 @@
-"""Actor and critic MLPs, and the policy functions built on them."""
+"""Actor and critic MLPs, and their fast forward and backward passes."""
 
 from __future__ import annotations
 
@@ -46,13 +46,14 @@ class MLP(nn.Module):
 
 def make_actor(
     hidden_sizes: Sequence[int],
-    num_actions: int,
+    out_dim: int,
     activation: str = "relu",
     obs_norm: bool = False,
     obs_norm_clip: float = 10.0,
 ) -> MLP:
-    """Categorical policy: the MLP outputs one logit per action."""
-    return MLP(tuple(hidden_sizes), num_actions, activation, obs_norm, obs_norm_clip)
+    """Policy network: the MLP outputs the `out_dim` parameters of the action distribution
+    (`evoac.distributions`; a categorical's logits, one per action)."""
+    return MLP(tuple(hidden_sizes), out_dim, activation, obs_norm, obs_norm_clip)
 
 
 def make_critic(
@@ -67,6 +68,16 @@ def make_critic(
 
 def init_params(net: MLP, key: jax.Array, obs_dim: int) -> Any:
     return net.init(key, jnp.zeros((obs_dim,)))
+
+
+def apply(net: MLP, variables: Any, x: jax.Array) -> jax.Array:
+    """`net.apply(variables, x)`, in the `(net, variables, x)` form `forward` has."""
+    return net.apply(variables, x)
+
+
+def output_layer(net: MLP) -> str:
+    """The name of `net`'s last (linear) layer in its `"params"`."""
+    return f"Dense_{len(net.hidden_sizes)}"
 
 
 def param_template(net: MLP, obs_dim: int) -> Any:
@@ -185,44 +196,19 @@ def batch_apply(net: MLP) -> Any:
     return fn
 
 
-def choose_action(logits: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
-    """Sample from the categorical policy of `logits`, or take its most likely action."""
-    if greedy:
-        return jnp.argmax(logits, axis=-1)
-    return jax.random.categorical(key, logits)
+def act(actor: MLP, params: Any, obs: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
+    """The action of a categorical `actor` at `obs` (kept for callers that predate
+    `evoac.distributions`; algorithms act through their `distribution.act`)."""
+    from evoac.distributions import Categorical
 
-
-def fold_two_actions(net: MLP, variables: Any) -> Any:
-    """A two-action actor's last layer as one output: the second logit minus the first."""
-    last = f"Dense_{len(net.hidden_sizes)}"
-    kernel, bias = variables["params"][last]["kernel"], variables["params"][last]["bias"]
-    difference = {"kernel": kernel[:, 1:] - kernel[:, :1], "bias": bias[1:] - bias[:1]}
-    return variables | {"params": variables["params"] | {last: difference}}
-
-
-def _sign_action(difference: jax.Array) -> jax.Array:
-    """Action 1 where its logit is the larger, else 0 (`argmax` also breaks ties to 0)."""
-    return (difference[..., 0] > 0).astype(jnp.int32)
+    return Categorical(actor.out_dim).act(actor, params, obs, key, greedy)
 
 
 def evaluation_action(
     net: MLP, variables: Any, obs: jax.Array, key: jax.Array, greedy: bool
 ) -> jax.Array:
-    """`choose_action(forward(...))`: one policy's action over many evaluation episodes.
+    """`act` through `forward` (multiply-adds): one policy's action over many episodes
+    (kept for callers that predate `evoac.distributions`, as `act` is)."""
+    from evoac.distributions import Categorical
 
-    Greedy with two actions, the last layer folds into one output, the difference of the
-    two logits, whose sign is the action (a tie goes to action 0, as with `argmax`): one sum
-    over the hidden units instead of two and an argmax. Evaluations ran 1.3x as fast.
-    """
-    if greedy and net.out_dim == 2:
-        return _sign_action(forward(net, fold_two_actions(net, variables), obs))
-    return choose_action(forward(net, variables, obs), key, greedy)
-
-
-def act(actor: MLP, params: Any, obs: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
-    """Sample an action from the categorical policy, or take its most likely action (with
-    two actions, from the folded last layer, as `evaluation_action` does)."""
-    if greedy and actor.out_dim == 2:
-        folded = fold_two_actions(actor, params)
-        return _sign_action(actor.clone(out_dim=1).apply(folded, obs))
-    return choose_action(actor.apply(params, obs), key, greedy)
+    return Categorical(net.out_dim).act(net, variables, obs, key, greedy, forward)

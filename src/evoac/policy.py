@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from evoac.distributions import Categorical, Distribution
 from evoac.envs import EnvSpec, EvoacError, env_dims, make_env
 from evoac.registry import get_entry
 from evoac.runner import RunConfig, read_run_config
@@ -87,6 +88,7 @@ class TrainedRun:
             env_id=self.run.env_id,
             seed=self.seeds[index],
             algo=self.run.algo,
+            distribution=self.algorithm.distribution,
         )
 
     def status_of(self, seed: int) -> str | None:
@@ -138,7 +140,8 @@ class Policy:
     """The final actor of one seed: call it on one observation (-> int) or a batch (-> ints).
 
     Greedy (the most likely action) by default; with `stochastic=True` it samples from the
-    categorical policy using `rng` (a `numpy.random.Generator` or a seed).
+    action distribution (`distribution`, default categorical) using `rng` (a
+    `numpy.random.Generator` or a seed).
     """
 
     def __init__(
@@ -153,6 +156,7 @@ class Policy:
         env_id: str = "",
         seed: int = 0,
         algo: str = "",
+        distribution: Distribution | None = None,
     ):
         self.params = params
         self.obs_dim, self.num_actions = obs_dim, num_actions
@@ -160,6 +164,7 @@ class Policy:
         self.rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         self.env_id, self.seed, self.algo = env_id, seed, algo
         self._logits = apply  # (params, obs) -> logits, jitted
+        self.distribution = Categorical(num_actions) if distribution is None else distribution
 
     def logits(self, obs: Any) -> np.ndarray:
         """Action logits for one observation `[obs_dim]` or a batch `[n, obs_dim]`."""
@@ -172,16 +177,11 @@ class Policy:
         return np.asarray(self._logits(self.params, obs))
 
     def probabilities(self, obs: Any) -> np.ndarray:
-        logits = self.logits(obs)
-        z = np.exp(logits - logits.max(-1, keepdims=True))
-        return z / z.sum(-1, keepdims=True)
+        return self.distribution.probabilities_numpy(self.logits(obs))
 
     def __call__(self, obs: Any) -> int | np.ndarray:
-        logits = self.logits(obs)
-        if self.stochastic:
-            logits = logits + self.rng.gumbel(size=logits.shape)  # Gumbel-max: a categorical draw
-        actions = logits.argmax(-1)
-        return int(actions) if actions.ndim == 0 else actions.astype(np.int64)
+        rng = self.rng if self.stochastic else None
+        return self.distribution.numpy_action(self.logits(obs), rng)
 
     def __repr__(self) -> str:
         mode = "stochastic" if self.stochastic else "greedy"

@@ -1,0 +1,211 @@
+"""Action distributions: the one place that knows the type of an action.
+
+An actor network outputs `distribution.out_dim` numbers per observation, the parameters of a
+distribution over actions; everything that turns them into actions, log-probabilities or
+entropies goes through the distribution, on three levels:
+
+- on outputs: `sample`, `mode`, `log_prob`, `entropy`, `log_prob_and_entropy`;
+- on a network: `act` (one action, for rollouts and evaluation) and `log_prob_and_entropy_fn`
+  (a learner's batch of steps), which may rewrite the network's last layer to go faster;
+- on the host: `numpy_action`, for `evoac.Policy` outside JAX.
+
+`Categorical` (discrete actions, one logit each) is the only one so far; a diagonal Gaussian
+for continuous actions would be a second class here with the same methods.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from evoac import networks
+from evoac.envs import EvoacError
+
+Apply = Callable[[Any, Any, jax.Array], jax.Array]
+"""`apply(net, variables, obs) -> outputs`: `networks.apply`, `networks.forward`, ..."""
+
+
+@runtime_checkable
+class Distribution(Protocol):
+    """What evoac needs of an action distribution (see the module docstring)."""
+
+    out_dim: int
+
+    def sample(self, key: jax.Array, outputs: jax.Array) -> jax.Array: ...
+
+    def mode(self, outputs: jax.Array) -> jax.Array: ...
+
+    def log_prob_and_entropy(
+        self, outputs: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array]: ...
+
+    def act(
+        self, net: Any, variables: Any, obs: jax.Array, key: jax.Array, greedy: bool, apply: Apply
+    ) -> jax.Array: ...
+
+    def log_prob_and_entropy_fn(self, net: Any, batch_apply: Callable[[Any], Apply]) -> Any: ...
+
+    def numpy_action(self, outputs: np.ndarray, rng: np.random.Generator | None) -> Any: ...
+
+
+@jax.custom_jvp
+def two_action_log_prob_and_entropy(
+    difference: jax.Array, took_second: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """`log pi(a|s)` and the entropy of a two-action policy from its logit difference
+    `d = logit 1 - logit 0`: `log p1 = -softplus(-d)`, `log p0 = -softplus(d)`.
+
+    The derivatives are written out, `d log pi(a) / dd = [a = 1] - p1` and
+    `d entropy / dd = -p1 p0 d`: autodiff of the softplus and sigmoid takes two more
+    exponentials and their guards per step (the largest kernel of an A2C update).
+    """
+    log_p1, log_p0 = -jax.nn.softplus(-difference), -jax.nn.softplus(difference)
+    p1 = jax.nn.sigmoid(difference)
+    entropy = -(p1 * log_p1 + (1.0 - p1) * log_p0)
+    return jnp.where(took_second, log_p1, log_p0), entropy
+
+
+@two_action_log_prob_and_entropy.defjvp
+def _two_action_jvp(primals: tuple, tangents: tuple) -> tuple:
+    difference, took_second = primals
+    outputs = two_action_log_prob_and_entropy(difference, took_second)
+    p1 = jax.nn.sigmoid(difference)
+    d_difference = tangents[0]
+    d_taken = (took_second.astype(p1.dtype) - p1) * d_difference
+    d_entropy = -(p1 * (1.0 - p1) * difference) * d_difference
+    return outputs, (d_taken, d_entropy)
+
+
+def fold_two_actions(net: Any, variables: Any) -> tuple[Any, Any]:
+    """A two-action actor as a one-output network: the second logit minus the first.
+
+    Returns `(net, variables)` of the folded network, whose last layer is the difference of
+    the two columns of the actor's.
+    """
+    last = networks.output_layer(net)
+    kernel, bias = variables["params"][last]["kernel"], variables["params"][last]["bias"]
+    difference = {"kernel": kernel[:, 1:] - kernel[:, :1], "bias": bias[1:] - bias[:1]}
+    return net.clone(out_dim=1), variables | {"params": variables["params"] | {last: difference}}
+
+
+def _sign_action(difference: jax.Array) -> jax.Array:
+    """Action 1 where its logit is the larger, else 0 (`argmax` also breaks ties to 0)."""
+    return (difference[..., 0] > 0).astype(jnp.int32)
+
+
+@dataclass(frozen=True)
+class Categorical:
+    """`num_actions` discrete actions, one logit each (a softmax policy).
+
+    With two actions the softmax depends only on the difference of the two logits, so the
+    actor's last layer folds into one output (`fold_two_actions`) wherever the logits
+    themselves are not needed: the greedy action is the sign of the difference (a tie goes
+    to action 0, as with `argmax`), and the log-probabilities and entropy are logistic in it
+    (`two_action_log_prob_and_entropy`). One sum over the hidden units per step instead of
+    two: evaluations ran 1.3x as fast, A2C's update 1.2x, in the forward and the backward.
+    """
+
+    num_actions: int
+
+    @property
+    def out_dim(self) -> int:
+        return self.num_actions
+
+    @property
+    def folds(self) -> bool:
+        """Whether the two-action fold applies."""
+        return self.num_actions == 2
+
+    def sample(self, key: jax.Array, logits: jax.Array) -> jax.Array:
+        return jax.random.categorical(key, logits)
+
+    def mode(self, logits: jax.Array) -> jax.Array:
+        """The most likely action (ties to the first)."""
+        return jnp.argmax(logits, axis=-1)
+
+    def action(self, logits: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
+        """`mode(logits)` if `greedy`, else `sample(key, logits)`."""
+        return self.mode(logits) if greedy else self.sample(key, logits)
+
+    def log_prob_and_entropy(
+        self, logits: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """`log pi(a|s)` of `actions` and the entropy, for logits `[..., num_actions]`."""
+        log_probs = jax.nn.log_softmax(logits)
+        taken = jnp.take_along_axis(log_probs, actions[..., None], axis=-1)[..., 0]
+        return taken, -(jnp.exp(log_probs) * log_probs).sum(-1)
+
+    def log_prob(self, logits: jax.Array, actions: jax.Array) -> jax.Array:
+        return self.log_prob_and_entropy(logits, actions)[0]
+
+    def entropy(self, logits: jax.Array) -> jax.Array:
+        log_probs = jax.nn.log_softmax(logits)
+        return -(jnp.exp(log_probs) * log_probs).sum(-1)
+
+    def act(
+        self,
+        net: Any,
+        variables: Any,
+        obs: jax.Array,
+        key: jax.Array,
+        greedy: bool,
+        apply: Apply = networks.apply,
+    ) -> jax.Array:
+        """The action of `net` with `variables` at `obs`, its outputs computed by `apply`.
+
+        `apply=networks.forward` (multiply-adds) for one policy over many episodes, the
+        default `networks.apply` elsewhere. Greedy with two actions: the folded network's sign.
+        """
+        if greedy and self.folds:
+            return _sign_action(apply(*fold_two_actions(net, variables), obs))
+        return self.action(apply(net, variables, obs), key, greedy)
+
+    def log_prob_and_entropy_fn(
+        self, net: Any, batch_apply: Callable[[Any], Apply] = networks.batch_apply
+    ) -> Callable[[Any, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]:
+        """`fn(variables, obs, actions) -> (log_prob, entropy)` at every step of a batch.
+
+        `batch_apply(net)` makes the forward pass a gradient goes through (built once here).
+        """
+        if self.folds:
+            folded = batch_apply(net.clone(out_dim=1))
+
+            def two_actions(variables, obs, actions):
+                difference = folded(fold_two_actions(net, variables)[1], obs)[..., 0]
+                return two_action_log_prob_and_entropy(difference, actions == 1)
+
+            return two_actions
+        forward = batch_apply(net)
+        return lambda variables, obs, actions: self.log_prob_and_entropy(
+            forward(variables, obs), actions
+        )
+
+    def probabilities_numpy(self, logits: np.ndarray) -> np.ndarray:
+        z = np.exp(logits - logits.max(-1, keepdims=True))
+        return z / z.sum(-1, keepdims=True)
+
+    def numpy_action(
+        self, logits: np.ndarray, rng: np.random.Generator | None = None
+    ) -> int | np.ndarray:
+        """The most likely action (int, or int64 array for a batch), or with `rng` a draw
+        (Gumbel-max: the argmax of the logits plus Gumbel noise)."""
+        if rng is not None:
+            logits = logits + rng.gumbel(size=logits.shape)
+        actions = logits.argmax(-1)
+        return int(actions) if actions.ndim == 0 else actions.astype(np.int64)
+
+
+def for_action_space(space: Any) -> Categorical:
+    """The distribution of an env's action space (a gymnax space)."""
+    if hasattr(space, "n"):
+        return Categorical(int(space.n))
+    raise EvoacError(f"action space {space!r} is not supported: only discrete actions so far")
+
+
+def for_env(env: Any, env_params: Any) -> Categorical:
+    return for_action_space(env.action_space(env_params))
