@@ -1,7 +1,7 @@
 """Evolution strategies on the flattened actor parameters (paper section 2.2).
 
-A strategy holds only static settings; its state is an immutable pytree. The interface is
-ask / tell with fitness *maximised*:
+A strategy (`evoac.algorithm.Strategy`) holds only static settings; its state is an immutable
+pytree. The interface is ask / tell with fitness *maximised*:
 
     state = strategy.init(key, mean)
     population = strategy.ask(key, state)          # [population_size, num_dims]
@@ -9,8 +9,10 @@ ask / tell with fitness *maximised*:
     strategy.mean(state)                           # the current policy's parameters
     strategy.with_mean(state, mean)                # re-centre (used by vanilla E-A2C)
 
-The paper's two variants are `WeightedES` and `BestES`; every other strategy is an evosax
-distribution-based strategy behind one adapter, `EvosaxES` (see `EVOSAX_STRATEGIES`).
+The paper's two variants are `WeightedES` and `BestES`, two `tell`s of one Gaussian
+perturbation (`GaussianES`); every other strategy is an evosax distribution-based strategy
+behind one adapter, `EvosaxES` (see `EVOSAX_STRATEGIES`). `PopulationSettings` are the
+options of the population, shared by `es` and the hybrids.
 
 Reading of "normalize this" (the paper is ambiguous): the paper's settings (population 50,
 std 0.1, lr 0.001) are those of the classic NES-on-CartPole recipe, whose update is
@@ -34,7 +36,14 @@ from evosax.core.optimizer import clipup
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from evoac import exploration, networks
+from evoac import distributions, exploration, networks
+from evoac.algorithm import (
+    TRAIN_EPISODES,
+    TRAIN_RETURN_MAX,
+    TRAIN_RETURN_MEAN,
+    TRAIN_STEPS,
+    Strategy,
+)
 from evoac.config import option
 from evoac.envs import EvoacError, env_dims, episode_returns, queued_episode_returns
 from evoac.exploration import EpisodeSummary, ExplorationSettings, NoveltySearch
@@ -85,15 +94,16 @@ def gaussian_noise(
 
 
 @dataclass(frozen=True)
-class WeightedES:
-    """Reward-weighted combination of the noises (the paper's Fig. 6)."""
+class GaussianES:
+    """Candidates `mean + std * eps` around one point, `eps` standard normal (`gaussian_noise`).
+
+    The paper's two strategies share everything but how `tell` moves the point; each
+    declares `antithetic` (mirrored pairs) after its own fields, where its positional
+    arguments have always had it.
+    """
 
     population_size: int
     std: float
-    learning_rate: float
-    fitness_shaping: str = "zscore"
-    antithetic: bool = False
-    step_normalization: str = "population"
 
     def init(self, key: jax.Array, mean: jax.Array) -> PaperESState:
         return PaperESState(mean=mean, parent_fitness=jnp.float32(-jnp.inf))
@@ -101,6 +111,22 @@ class WeightedES:
     def ask(self, key: jax.Array, state: PaperESState) -> jax.Array:
         eps = gaussian_noise(key, self.population_size, state.mean.shape[0], self.antithetic)
         return state.mean + self.std * eps
+
+    def mean(self, state: PaperESState) -> jax.Array:
+        return state.mean
+
+    def with_mean(self, state: PaperESState, mean: jax.Array) -> PaperESState:
+        return state.replace(mean=mean)
+
+
+@dataclass(frozen=True)
+class WeightedES(GaussianES):
+    """Reward-weighted combination of the noises (the paper's Fig. 6)."""
+
+    learning_rate: float
+    fitness_shaping: str = "zscore"
+    antithetic: bool = False
+    step_normalization: str = "population"
 
     def tell(
         self, key: jax.Array, state: PaperESState, population: jax.Array, fitness: jax.Array
@@ -114,32 +140,17 @@ class WeightedES:
             step = self.learning_rate / (self.population_size * self.std) * direction
         return state.replace(mean=state.mean + step, parent_fitness=fitness.mean())
 
-    def mean(self, state: PaperESState) -> jax.Array:
-        return state.mean
-
-    def with_mean(self, state: PaperESState, mean: jax.Array) -> PaperESState:
-        return state.replace(mean=mean)
-
 
 @dataclass(frozen=True)
-class BestES:
+class BestES(GaussianES):
     """The best candidate of the generation becomes the parent (the paper's Fig. 7).
 
     With `keep_parent`, the parent survives unless a child beats the fitness it had when it was
     itself selected (one episode, so a lucky parent can linger: that is the trade-off).
     """
 
-    population_size: int
-    std: float
     antithetic: bool = False
     keep_parent: bool = False
-
-    def init(self, key: jax.Array, mean: jax.Array) -> PaperESState:
-        return PaperESState(mean=mean, parent_fitness=jnp.float32(-jnp.inf))
-
-    def ask(self, key: jax.Array, state: PaperESState) -> jax.Array:
-        eps = gaussian_noise(key, self.population_size, state.mean.shape[0], self.antithetic)
-        return state.mean + self.std * eps
 
     def tell(
         self, key: jax.Array, state: PaperESState, population: jax.Array, fitness: jax.Array
@@ -150,12 +161,6 @@ class BestES:
             mean=jnp.where(replace, population[best], state.mean),
             parent_fitness=jnp.where(replace, fitness[best], state.parent_fitness),
         )
-
-    def mean(self, state: PaperESState) -> jax.Array:
-        return state.mean
-
-    def with_mean(self, state: PaperESState, mean: jax.Array) -> PaperESState:
-        return state.replace(mean=mean)
 
 
 OPTIMIZERS: dict[str, Callable[[float], optax.GradientTransformation]] = {
@@ -320,15 +325,15 @@ def make_strategy(
     selection: str,
     population_size: int,
     std: float,
-    learning_rate: float,
     num_dims: int,
+    learning_rate: float = 0.001,
     fitness_shaping: str = "zscore",
     antithetic: bool = False,
     step_normalization: str = "population",
     keep_parent: bool = False,
     strategy_std: float | None = None,
     strategy_lr: float | None = None,
-) -> Any:
+) -> Strategy:
     """Build the strategy called `name`; `paper` picks weighted or best by `selection`.
 
     `std` and `learning_rate` are the paper strategy's; an evosax strategy uses `strategy_std`
@@ -353,7 +358,49 @@ def make_strategy(
 
 
 @dataclass(frozen=True)
-class ESSettings(ExplorationSettings):
+class PopulationSettings:
+    """The population of every ES-based algorithm: ES candidates, or a hybrid's learners."""
+
+    strategy: str = option(
+        "paper",
+        "ES strategy: the paper's or an evosax one (see `evoac list`)",
+        choices=tuple(STRATEGY_DESCRIPTIONS),
+    )
+    population_size: int = option(
+        50, "candidates (ES) or learners (E-A2C) per generation (paper: 50)", low=2
+    )
+    noise_std: float = option(
+        0.1,
+        "paper strategy: std of the Gaussian noise on the actor's parameters (paper: 0.1)",
+        low=0.0,
+        low_open=True,
+    )
+    strategy_std: float | None = option(
+        None, "evosax strategy: initial std (none: its tuned default)", low=0.0, low_open=True
+    )
+    strategy_lr: float | None = option(
+        None, "evosax strategy: learning rate (none: its tuned default)", low=0.0, low_open=True
+    )
+
+
+def population_strategy(
+    settings: PopulationSettings, num_dims: int, *, selection: str, **paper: Any
+) -> Strategy:
+    """`make_strategy` of the population `settings`; `paper`: the paper strategy's options."""
+    return make_strategy(
+        settings.strategy,
+        selection=selection,
+        population_size=settings.population_size,
+        std=settings.noise_std,
+        num_dims=num_dims,
+        strategy_std=settings.strategy_std,
+        strategy_lr=settings.strategy_lr,
+        **paper,
+    )
+
+
+@dataclass(frozen=True)
+class ESSettings(PopulationSettings, ExplorationSettings):
     """The ES settings every ES-based algorithm shares; `ESConfig` adds the paper variant.
 
     The exploration options (observation normalisation, novelty search) are documented in
@@ -362,11 +409,6 @@ class ESSettings(ExplorationSettings):
 
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
-    strategy: str = option(
-        "paper", "ES strategy (see `evoac list`)", choices=tuple(STRATEGY_DESCRIPTIONS)
-    )
-    population_size: int = option(50, "candidates per generation", low=2)
-    noise_std: float = option(0.1, "std of the Gaussian parameter noise", low=0.0, low_open=True)
     learning_rate: float = option(0.001, "step size of the weighted update", low=0.0, low_open=True)
     fitness_shaping: str = option(
         "zscore", "weights from returns (weighted ES)", choices=tuple(FITNESS_SHAPINGS)
@@ -381,12 +423,6 @@ class ESSettings(ExplorationSettings):
     greedy_actions: bool = option(True, "candidates act greedily (argmax) in their episode")
     candidate_lanes: int = option(
         4, "lanes per seed the candidates' episodes take turns on (0: one each)", low=0
-    )
-    strategy_std: float | None = option(
-        None, "evosax strategy: initial std (none: its tuned default)", low=0.0, low_open=True
-    )
-    strategy_lr: float | None = option(
-        None, "evosax strategy: learning rate (none: its tuned default)", low=0.0, low_open=True
     )
 
 
@@ -418,35 +454,44 @@ class ES:
     vanilla-ea2c 1.8x (benchmarks/README.md); each candidate's episode is the same either way.
     """
 
-    def __init__(self, config: ESConfig, env: Any, env_params: Any, horizon: int):
+    def __init__(
+        self,
+        config: ESConfig,
+        env: Any,
+        env_params: Any,
+        horizon: int,
+        *,
+        actor: Any = None,
+        strategy: Strategy | None = None,
+    ):
+        """`actor` (default: made from `config`) is the network whose parameters the strategy
+        searches (a hybrid passes its learner's); `strategy` defaults to `config`'s."""
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, self.num_actions = env_dims(env, env_params)
-        self.actor = networks.make_actor(
-            config.actor_hidden,
-            self.num_actions,
-            config.activation,
-            config.obs_norm,
-            config.obs_norm_clip,
-        )
+        self.distribution = distributions.for_env(env, env_params)
+        if actor is None:
+            norm = (config.obs_norm, config.obs_norm_clip)
+            actor = networks.make_actor(
+                config.actor_hidden, self.distribution.out_dim, config.activation, *norm
+            )
+        self.actor = actor
         self.novelty = NoveltySearch.from_settings(config)
         template = networks.param_template(self.actor, self.obs_dim)
         flat, self.unravel = ravel_pytree(exploration.trainable(template))
         self.num_dims = flat.shape[0]
-        self.strategy = make_strategy(
-            config.strategy,
-            selection=config.selection,
-            population_size=config.population_size,
-            std=config.noise_std,
-            learning_rate=config.learning_rate,
-            num_dims=self.num_dims,
-            fitness_shaping=config.fitness_shaping,
-            antithetic=config.antithetic,
-            step_normalization=config.step_normalization,
-            keep_parent=config.keep_parent,
-            strategy_std=config.strategy_std,
-            strategy_lr=config.strategy_lr,
-        )
+        if strategy is None:
+            strategy = population_strategy(
+                config,
+                self.num_dims,
+                selection=config.selection,
+                learning_rate=config.learning_rate,
+                fitness_shaping=config.fitness_shaping,
+                antithetic=config.antithetic,
+                step_normalization=config.step_normalization,
+                keep_parent=config.keep_parent,
+            )
+        self.strategy = strategy
         self.episodes_per_iteration = config.population_size
         self.episode_sources = ("es_candidate",)
         # Candidates' episodes run on a few lanes per seed that take turns, except where an
@@ -525,9 +570,8 @@ class ES:
 
     def candidate_action(self, params: Any, obs: jax.Array, key: jax.Array) -> jax.Array:
         """A candidate's action (multiply-adds, no dot: `networks.forward`)."""
-        return networks.evaluation_action(
-            self.actor, params, obs, key, greedy=self.config.greedy_actions
-        )
+        greedy = self.config.greedy_actions
+        return self.distribution.act(self.actor, params, obs, key, greedy, networks.forward)
 
     def explore(
         self, obs_stats: Any, archive: Any, episodes: EpisodeSummary
@@ -554,10 +598,10 @@ class ES:
         )
         strategy_state = self.strategy.tell(tell_key, state.strategy, population, fitness)
         metrics = {
-            "train/return_mean": episodes.returns.mean(),
-            "train/return_max": episodes.returns.max(),
-            "train/episodes": jnp.int32(population.shape[0]),
-            "train/steps": episodes.lengths.sum(),
+            TRAIN_RETURN_MEAN: episodes.returns.mean(),
+            TRAIN_RETURN_MAX: episodes.returns.max(),
+            TRAIN_EPISODES: jnp.int32(population.shape[0]),
+            TRAIN_STEPS: episodes.lengths.sum(),
             **explore_metrics,
         }
         return ESState(strategy_state, obs_stats, archive), metrics
