@@ -9,8 +9,18 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
+from evoac.a2c import A2C, A2CConfig
+from evoac.algorithm import Algorithm, Learner
 from evoac.envs import EvoacError
-from evoac.hybrids import EA2CConfig, EvolutionaryA2C, VanillaEA2C
+from evoac.hybrids import (
+    Composition,
+    EA2CConfig,
+    EvolutionaryA2C,
+    EvolutionaryHybrid,
+    VanillaEA2C,
+    VanillaHybrid,
+    project,
+)
 from evoac.registry import build_config, get_entry
 from evoac.runner import RunConfig, train
 
@@ -260,9 +270,73 @@ def test_vanilla_jump_moves_the_actor_only_and_keeps_or_resets_adam(cartpole, va
         assert_trees_equal(jumped.critic_params, learner.critic_params)
         assert_trees_equal(jumped.critic_opt_state, learner.critic_opt_state)
     assert_trees_equal(keep.jump(learner, target).actor_opt_state, learner.actor_opt_state)
-    fresh = reset.a2c.actor_opt.init(target)
+    fresh = reset.learner.actor_opt.init(target)
     assert_trees_equal(reset.jump(learner, target).actor_opt_state, fresh)
     assert trees_differ(fresh, learner.actor_opt_state)
+
+
+# ---- generic over the learner ------------------------------------------------------------------
+
+
+def protocol_members(protocol: type) -> set[str]:
+    """The attributes and methods a protocol declares, its protocol bases' included."""
+    names = set()
+    for cls in protocol.__mro__:
+        if getattr(cls, "_is_protocol", False) and cls.__module__ == "evoac.algorithm":
+            names |= set(cls.__dict__.get("__annotations__", {}))
+            names |= {n for n, v in cls.__dict__.items() if callable(v) and not n.startswith("_")}
+    return names
+
+
+class ContractOnly:
+    """A learner that lends a hybrid only the members of the `Learner` protocol."""
+
+    members = protocol_members(Learner)
+
+    def __init__(self, learner):
+        self._learner = learner
+
+    def __getattr__(self, name):
+        if name not in self.members:
+            raise AttributeError(f"{name!r} is not part of the Learner contract")
+        return getattr(self._learner, name)
+
+
+def test_registered_hybrids_are_compositions_with_the_a2c_learner():
+    assert get_entry("vanilla-ea2c").build == Composition(VanillaHybrid, A2C)
+    assert get_entry("ea2c").build == Composition(EvolutionaryHybrid, A2C)
+    assert {"init", "step", "with_actor", "with_obs_stats", "episodes_per_update"} <= (
+        ContractOnly.members
+    )
+
+
+@pytest.mark.parametrize(
+    ("hybrid", "algo", "overrides"),
+    [
+        (VanillaHybrid, "vanilla-ea2c", {"es_update": "best", "adam_on_jump": "reset"}),
+        (EvolutionaryHybrid, "ea2c", {"a2c_episodes": 2, "selection_metric": "extra"}),
+    ],
+    ids=["vanilla", "evolutionary"],
+)
+def test_hybrids_use_only_the_learner_contract(cartpole, hybrid, algo, overrides):
+    """A hybrid over a learner that offers nothing but the `Learner` members takes the same
+    steps as the registered hybrid over A2C."""
+    env, env_params, spec = cartpole
+    config = build_config(algo, overrides={"population_size": 4, **overrides})
+    learner = ContractOnly(A2C(project(config, A2CConfig), env, env_params, spec.horizon))
+    assert isinstance(learner, Learner)
+    composed = hybrid(config, env, env_params, spec.horizon, learner=learner)
+    registered = get_entry(algo).build(config, env, env_params, spec.horizon)
+    assert isinstance(composed, Algorithm) and type(registered) is hybrid
+
+    def run(algo):
+        def two_steps(key):
+            keys = jax.random.split(key, 2)
+            return jax.lax.scan(algo.step, algo.init(key), keys)
+
+        return jax.jit(two_steps)(jax.random.PRNGKey(4))
+
+    assert_trees_equal(run(composed), run(registered))
 
 
 # ---- learning (CartPole-v0, default budgets) ---------------------------------------------------

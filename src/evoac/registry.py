@@ -1,4 +1,8 @@
-"""Algorithm names -> config class, constructor, presets and default budget."""
+"""Algorithm names -> config class, constructor, presets and default budget.
+
+A hybrid is a registration: a config class joining its settings and its learner's, and a
+`hybrids.Composition` of the hybrid (Vanilla or Evolutionary) and the learner class.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,13 @@ from evoac.a2c import A2C, A2CConfig
 from evoac.config import apply_overrides, validate
 from evoac.envs import EvoacError
 from evoac.es import ES, ESConfig
-from evoac.hybrids import EA2CConfig, EvolutionaryA2C, VanillaEA2C, VanillaEA2CConfig
+from evoac.hybrids import (
+    Composition,
+    EA2CConfig,
+    EvolutionaryHybrid,
+    VanillaEA2CConfig,
+    VanillaHybrid,
+)
 
 
 @dataclass(frozen=True)
@@ -19,7 +29,8 @@ class AlgorithmEntry:
     description: str
     config_cls: type
     build: Callable[..., Any]
-    """`build(config, env, env_params, horizon) -> algorithm` with init / step / policy_params."""
+    """`build(config, env, env_params, horizon) -> algorithm`, an `evoac.algorithm.Algorithm`;
+    a hybrid's is a `hybrids.Composition` of the hybrid and its learner."""
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Named field overrides; `paper` holds the paper's settings."""
     default_max_episodes: int = 1000
@@ -116,7 +127,7 @@ register(
         candidate_action_field="greedy_actions",
         description="vanilla E-A2C: one ES update, then one A2C update, each iteration (paper 3.1)",
         config_cls=VanillaEA2CConfig,
-        build=VanillaEA2C,
+        build=Composition(VanillaHybrid, A2C),
         presets={
             "paper": {"es_update": "weighted"},
             "tuned": {"es_update": "best", "actor_lr": 0.03},
@@ -137,7 +148,7 @@ register(
         candidate_action_field="selection_greedy",
         description="evolutionary A2C: a population of A2C learners, best one spawns (paper 3.2)",
         config_cls=EA2CConfig,
-        build=EvolutionaryA2C,
+        build=Composition(EvolutionaryHybrid, A2C),
         presets={
             "paper": {"population_size": 50, "noise_std": 0.1, "a2c_episodes": 5},
             "tuned": {"population_size": 10, "noise_std": 0.1, "a2c_episodes": 2},
