@@ -97,3 +97,27 @@ def test_every_strategy_satisfies_the_contract(name, selection):
     strategy = make_strategy(name, selection=selection, population_size=8, std=0.1, num_dims=6)
     assert isinstance(strategy, Strategy)
     assert strategy.population_size == 8
+
+
+def test_the_runner_refuses_a_registration_that_misses_the_contract():
+    from evoac.envs import EvoacError
+    from evoac.registry import AlgorithmEntry, register
+    from evoac.runner import RunConfig, Trainer
+
+    class NoSources:  # an A2C that forgot `episode_sources`
+        def __init__(self, *args):
+            self.a2c = A2C(*args)
+
+        def __getattr__(self, name):
+            if name == "episode_sources":
+                raise AttributeError(name)
+            return getattr(self.a2c, name)
+
+    register(AlgorithmEntry("no-sources", "A2C without episode sources", A2CConfig, NoSources))
+    try:
+        with pytest.raises(
+            EvoacError, match="not an evoac.algorithm.Algorithm: it lacks episode_sources"
+        ):
+            Trainer(RunConfig(algo="no-sources", num_seeds=1, max_episodes=5), A2CConfig())
+    finally:
+        ALGORITHMS.pop("no-sources")

@@ -29,6 +29,7 @@ from evoac.envs import (
     register_env,
     rollout,
 )
+from evoac.interop import make_gymnasium_env
 
 
 def random_policy(obs, key):
@@ -95,6 +96,8 @@ def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_list
     with pytest.raises(EvoacError, match="already registered"):
         register_env(spec)
     assert register_env(spec, replace=True) is spec
+    with pytest.raises(EvoacError, match="ShortPole-v0 has no Gymnasium twin"):
+        make_gymnasium_env("ShortPole-v0")
 
 
 @pytest.mark.parametrize(

@@ -20,7 +20,7 @@ import pytest
 
 import evoac
 from evoac import cli, networks
-from evoac.envs import ENV_SPECS, EvoacError, make_env, rollout
+from evoac.envs import EvoacError, gymnasium_twins, make_env, rollout
 from evoac.interop import evaluate_run, make_gymnasium_env
 from evoac.policy import load_run
 from evoac.registry import build_config
@@ -160,8 +160,8 @@ def test_render_writes_a_gif_of_one_episode(trained, tmp_path, capsys):
         assert frames.n_frames >= 2  # identical consecutive frames are merged
 
 
-@pytest.mark.parametrize("env_id", list(ENV_SPECS))
-def test_every_env_id_exists_in_gymnasium_with_the_same_horizon(env_id):
+@pytest.mark.parametrize("env_id", [spec.id for spec in gymnasium_twins()])
+def test_every_gymnasium_twin_exists_with_the_same_horizon(env_id):
     env = make_gymnasium_env(env_id)  # raises if the step limits differ
     gym_obs, _ = env.reset(seed=0)
     jax_env, env_params, _ = make_env(env_id)

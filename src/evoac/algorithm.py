@@ -88,6 +88,18 @@ class Algorithm(Protocol):
         ...
 
 
+def missing_members(obj: Any, protocol: type) -> list[str]:
+    """The members `protocol` declares (attributes and methods) that `obj` lacks, for an
+    error message where `isinstance(obj, protocol)` is False."""
+    names = set()
+    for cls in protocol.__mro__:
+        if cls in (Protocol, object) or not getattr(cls, "_is_protocol", False):
+            continue
+        names |= set(getattr(cls, "__annotations__", {}))
+        names |= {n for n, v in vars(cls).items() if callable(v) and not n.startswith("_")}
+    return sorted(n for n in names if not hasattr(obj, n))
+
+
 @runtime_checkable
 class Learner(Algorithm, Protocol):
     """A gradient learner a hybrid can drive (the A2C learner; PPO would be another).

@@ -28,13 +28,16 @@ EVAL_FILE = "eval.json"
 
 
 def make_gymnasium_env(env_id: str, render_mode: str | None = None) -> Any:
-    """`gymnasium.make(env_id)`, checked to have the horizon evoac trains with."""
+    """The Gymnasium twin of `env_id` (`EnvSpec.gymnasium_id`), checked to have the horizon
+    evoac trains with."""
     import gymnasium
 
     spec = get_env_spec(env_id)
+    if spec.gymnasium_id is None:
+        raise EvoacError(f"{env_id} has no Gymnasium twin; use --backend gymnax")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # CartPole-v0 is "out of date" there; it is ours
-        env = gymnasium.make(env_id, render_mode=render_mode)
+        env = gymnasium.make(spec.gymnasium_id, render_mode=render_mode)
     limit = env.spec.max_episode_steps if env.spec is not None else None
     if limit != spec.horizon:
         env.close()

@@ -19,8 +19,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from evoac.algorithm import Algorithm, missing_members
 from evoac.config import validate
-from evoac.envs import make_env
+from evoac.envs import EvoacError, make_env
 from evoac.registry import get_entry
 from evoac.runner.plan import Plan, RunConfig, check_seeds
 from evoac.runner.program import Program, SeedCarry
@@ -86,6 +87,12 @@ class Trainer(Program):
         check_seeds(run)
         env, env_params, spec = make_env(run.env_id)
         algorithm = self.entry.build(algo_config, env, env_params, spec.horizon)
+        if not isinstance(algorithm, Algorithm):  # a registration that misses the contract
+            raise EvoacError(
+                f"{run.algo} builds a {type(algorithm).__name__}, which is not an "
+                f"evoac.algorithm.Algorithm: it lacks "
+                f"{', '.join(missing_members(algorithm, Algorithm))}"
+            )
         super().__init__(run, env, env_params, spec, algorithm, Plan.make(run, algorithm, spec))
         self.compiled_ahead_s = 0.0  # see `compile`
         self.init_compile_s = 0.0  # see `initial_carries`

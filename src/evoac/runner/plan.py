@@ -161,7 +161,7 @@ class Plan:
         local_seeds = run.num_seeds // num_devices
         return cls(
             episodes_per_iteration=per_iteration,
-            episode_sources=tuple(getattr(algorithm, "episode_sources", ("training",))),
+            episode_sources=tuple(algorithm.episode_sources),
             confirm_episodes=(
                 spec.confirm_episodes if run.confirm_episodes < 0 else run.confirm_episodes
             ),

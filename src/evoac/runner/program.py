@@ -17,6 +17,13 @@ from jax.extend.core import jaxpr_as_fun
 from jax.sharding import PartitionSpec as P
 
 from evoac import networks
+from evoac.algorithm import (
+    TRAIN_EPISODES,
+    TRAIN_RETURN_MAX,
+    TRAIN_RETURN_MEAN,
+    TRAIN_STEPS,
+    source_return_max,
+)
 from evoac.envs import EnvSpec, episode_returns
 from evoac.runner.plan import Plan, RunConfig
 
@@ -114,8 +121,8 @@ class Program:
             lambda new, old: jnp.where(keep, new, old), new_state, carry.algo_state
         )
         diverging = active & ~finite
-        episodes = jnp.where(active, metrics["train/episodes"], 0)
-        steps = jnp.where(active, metrics["train/steps"], 0)
+        episodes = jnp.where(active, metrics[TRAIN_EPISODES], 0)
+        steps = jnp.where(active, metrics[TRAIN_STEPS], 0)
         hit_sources = sum(  # bit i: a training episode of kind `episode_sources[i]` hit
             (self._source_max(metrics, source) >= self.spec.threshold).astype(jnp.int32) << i
             for i, source in enumerate(self.plan.episode_sources)
@@ -125,7 +132,7 @@ class Program:
             iteration=carry.iteration + active,
             train_episodes=carry.train_episodes + episodes,
             train_steps=carry.train_steps + steps,
-            hit=carry.hit | (active & (metrics["train/return_max"] >= self.spec.threshold)),
+            hit=carry.hit | (active & (metrics[TRAIN_RETURN_MAX] >= self.spec.threshold)),
             diverged=carry.diverged | diverging,
             diverged_iteration=jnp.where(diverging, carry.iteration + 1, carry.diverged_iteration),
         )
@@ -134,8 +141,8 @@ class Program:
             "iteration": carry.iteration,
             "train_episodes": carry.train_episodes,
             "train_steps": carry.train_steps,
-            "return_mean": metrics["train/return_mean"],
-            "return_max": metrics["train/return_max"],
+            "return_mean": metrics[TRAIN_RETURN_MEAN],
+            "return_max": metrics[TRAIN_RETURN_MAX],
             "iteration_episodes": episodes,
             "iteration_steps": steps,
             "hit_sources": jnp.where(active, hit_sources, 0),
@@ -145,16 +152,16 @@ class Program:
     def _source_max(self, metrics: dict, source: str) -> jax.Array:
         """The best return of this iteration's training episodes of kind `source`."""
         if len(self.plan.episode_sources) == 1:
-            return metrics["train/return_max"]
-        return metrics[f"train/return_max/{source}"]
+            return metrics[TRAIN_RETURN_MAX]
+        return metrics[source_return_max(source)]
 
     def evaluate(self, actor_params: Any, key: jax.Array, episodes: int | None = None) -> jax.Array:
         """Mean return of the current policy over `episodes` (default `eval_episodes`)."""
-        actor = self.algorithm.actor
+        actor, distribution = self.algorithm.actor, self.algorithm.distribution
         greedy = self.run.eval_greedy
 
         def policy(obs, k):  # one policy, many episodes: multiply-adds (`networks.forward`)
-            return networks.evaluation_action(actor, actor_params, obs, k, greedy)
+            return distribution.act(actor, actor_params, obs, k, greedy, networks.forward)
 
         returns, _ = episode_returns(
             self.env, self.env_params, policy, key, self.spec.horizon,
