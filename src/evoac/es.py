@@ -426,13 +426,14 @@ class ESSettings(PopulationSettings, ExplorationSettings):
     )
 
 
+def selection_option(help: str) -> Any:
+    """The paper's choice of ES update: `weighted` combination or `best` candidate."""
+    return option("weighted", help, choices=("weighted", "best"))
+
+
 @dataclass(frozen=True)
 class ESConfig(ESSettings):
-    selection: str = option(
-        "weighted",
-        "paper strategy: weighted combination or best candidate",
-        choices=("weighted", "best"),
-    )
+    selection: str = selection_option("paper strategy: weighted combination or best candidate")
 
 
 class ESState(struct.PyTreeNode):

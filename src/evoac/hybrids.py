@@ -42,7 +42,14 @@ from evoac.algorithm import (
 )
 from evoac.config import option
 from evoac.envs import EvoacError, episode_returns
-from evoac.es import ES, ESConfig, ESSettings, PopulationSettings, population_strategy
+from evoac.es import (
+    ES,
+    ESConfig,
+    ESSettings,
+    PopulationSettings,
+    population_strategy,
+    selection_option,
+)
 from evoac.exploration import EpisodeSummary, NoveltySearch, NoveltySettings
 
 
@@ -86,10 +93,8 @@ class Composition:
 class VanillaSettings(ESSettings):
     """The ES settings, and how the ES and the learner are chained."""
 
-    es_update: str = option(
-        "weighted",
-        "paper strategy: ES update of each iteration, weighted combination or best candidate",
-        choices=("weighted", "best"),
+    es_update: str = selection_option(
+        "paper strategy: ES update of each iteration, weighted combination or best candidate"
     )
     adam_on_jump: str = option(
         "keep",
@@ -205,16 +210,20 @@ class VanillaHybrid:
         return VanillaEA2CState(learner, strategy_state, archive), metrics
 
 
-class VanillaEA2C(VanillaHybrid):
-    """Vanilla E-A2C: `VanillaHybrid` over the A2C learner (what `vanilla-ea2c` builds)."""
+class _OverA2C:
+    """A hybrid over the A2C learner, built from the hybrid's config alone."""
 
-    def __init__(self, config: VanillaEA2CConfig, env: Any, env_params: Any, horizon: int):
+    def __init__(self, config: Any, env: Any, env_params: Any, horizon: int):
         learner = A2C(project(config, A2CConfig), env, env_params, horizon)
         super().__init__(config, env, env_params, horizon, learner=learner)
 
     @property
     def a2c(self) -> A2C:
         return self.learner
+
+
+class VanillaEA2C(_OverA2C, VanillaHybrid):
+    """Vanilla E-A2C: `VanillaHybrid` over the A2C learner (what `vanilla-ea2c` builds)."""
 
 
 # ---- Evolutionary hybrids --------------------------------------------------------------------
@@ -513,13 +522,5 @@ class EvolutionaryHybrid:
         return state, metrics
 
 
-class EvolutionaryA2C(EvolutionaryHybrid):
+class EvolutionaryA2C(_OverA2C, EvolutionaryHybrid):
     """E-A2C: `EvolutionaryHybrid` over the A2C learner (what `ea2c` builds)."""
-
-    def __init__(self, config: EA2CConfig, env: Any, env_params: Any, horizon: int):
-        learner = A2C(project(config, A2CConfig), env, env_params, horizon)
-        super().__init__(config, env, env_params, horizon, learner=learner)
-
-    @property
-    def a2c(self) -> A2C:
-        return self.learner

@@ -10,6 +10,7 @@ programs are also kept on disk across processes (`enable_compilation_cache`).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import threading
 import time
@@ -96,20 +97,6 @@ class Trainer(Program):
         super().__init__(run, env, env_params, spec, algorithm, Plan.make(run, algorithm, spec))
         self.compiled_ahead_s = 0.0  # see `compile`
         self.init_compile_s = 0.0  # see `initial_carries`
-
-    # The plan's numbers, read as the trainer's own (`trainer.total_blocks`).
-    episodes_per_iteration = _plan_attribute("episodes_per_iteration")
-    episode_sources = _plan_attribute("episode_sources")
-    confirm_episodes = _plan_attribute("confirm_episodes")
-    total_iterations = _plan_attribute("total_iterations")
-    iterations_per_block = _plan_attribute("iterations_per_block")
-    total_blocks = _plan_attribute("total_blocks")
-    chunk_blocks = _plan_attribute("chunk_blocks")
-    seeds = _plan_attribute("seeds")
-    num_devices = _plan_attribute("num_devices")
-    mesh = _plan_attribute("mesh")
-    seed_group = _plan_attribute("seed_group")
-    eval_group = _plan_attribute("eval_group")
 
     def initial_carries(self) -> SeedCarry:
         """Every seed's carry, created on the device that trains it.
@@ -199,6 +186,11 @@ class Trainer(Program):
                 compiled = self._keep_compiled(chunk.result())
         compiled_now = lowered is not None or self.init_compile_s > 0
         return carries, compiled, time.perf_counter() - begin if compiled_now else 0.0
+
+
+# The plan's numbers, read as the trainer's own (`trainer.total_blocks`).
+for _name in (f.name for f in dataclasses.fields(Plan)):
+    setattr(Trainer, _name, _plan_attribute(_name))
 
 
 def compile_ahead(run: RunConfig, algo_config: Any) -> threading.Thread:
