@@ -13,8 +13,10 @@ import evoac
 evoac.configure_jax(cpu_devices=2)
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from evoac.analysis import RunResults  # noqa: E402
 from evoac.envs import make_env  # noqa: E402
 
 
@@ -68,3 +70,56 @@ def ctrl_c_after_first_checkpoint():
         watcher.join()
 
     return interrupt
+
+
+def finished_run(algo, per_iteration, hits, solves, budget_iterations, variant="", steps=10):
+    """A finished run whose seed i first hits at iteration hits[i] and passes its evaluations
+    from iteration solves[i] on (None: never); every seed trains its whole budget."""
+    num_seeds, its = len(hits), budget_iterations
+    iteration = np.arange(1, its + 1, dtype=float)
+    episodes = np.tile(iteration * per_iteration, (num_seeds, 1))
+    evaluation = np.array(
+        [np.where(iteration >= (s or its + 1), 200.0, 100.0) for s in solves], dtype=float
+    )
+    per_seed = [
+        {
+            "seed": i,
+            "first_hit_episodes": None if h is None else h * per_iteration,
+            "first_hit_iteration": h,
+            "first_hit_steps": None if h is None else h * per_iteration * steps,
+            "solved_episodes": None if s is None else s * per_iteration,
+            "solved_iteration": s,
+            "solved_steps": None if s is None else s * per_iteration * steps,
+            "train_episodes": its * per_iteration,
+            "iterations": its,
+            "train_steps": its * per_iteration * steps,
+            "status": "budget",
+        }
+        for i, (h, s) in enumerate(zip(hits, solves, strict=True))
+    ]
+    summary = {
+        "algo": algo,
+        "preset": "paper",
+        "variant": variant or "sampled",
+        "variants": ["greedy", "sampled"] if variant else ["sampled"],
+        "env": "CartPole-v0",
+        "seeds": list(range(num_seeds)),
+        "solve_score": 195.0,
+        "max_episodes": its * per_iteration,
+        "episodes_per_iteration": per_iteration,
+        "per_seed": per_seed,
+    }
+    curves = {
+        "train_episodes": episodes,
+        "train_steps": episodes * steps,
+        "eval_return_mean": evaluation,
+        "confirm_return_mean": np.full_like(evaluation, np.nan),
+    }
+    return RunResults(None, summary, {}, iteration.astype(int), curves)
+
+
+@pytest.fixture(scope="session")
+def make_run():
+    """`make_run(algo, per_iteration, hits, solves, budget_iterations, variant="")`: the
+    results of a finished run built by hand (see `finished_run`)."""
+    return finished_run

@@ -75,7 +75,7 @@ def discounted_returns(
     the next observation), else zero. Steps after the end carry zero rewards, so their returns
     are zero and ignored. As one episode has one end, `G = D @ r` with the upper-triangular
     `D[t, k] = gamma**(k - t)` (the tail added to the last reward): one matrix product, where
-    a reverse scan would run `horizon` sequential steps (a sixth of an A2C update's time).
+    a reverse scan would run `horizon` sequential steps.
     """
     horizon = rewards.shape[-1]
     if bootstrap_values is not None:

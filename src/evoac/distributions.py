@@ -107,7 +107,7 @@ class Categorical:
     themselves are not needed: the greedy action is the sign of the difference (a tie goes
     to action 0, as with `argmax`), and the log-probabilities and entropy are logistic in it
     (`two_action_log_prob_and_entropy`). One sum over the hidden units per step instead of
-    two: evaluations ran 1.3x as fast, A2C's update 1.2x, in the forward and the backward.
+    two, in the forward and the backward (benchmarks/LOG.md).
     """
 
     num_actions: int

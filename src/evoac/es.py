@@ -81,7 +81,7 @@ def gaussian_noise(
 
     Drawn with JAX's original Threefry bit layout, in which each hash gives two 32-bit
     draws (the partitionable layout, JAX's default, hashes once per draw): the noise of an
-    ES generation costs half as much (50 x 226 normals per seed, 90 to 49 us). The layout is
+    ES generation costs about half as much (benchmarks/LOG.md). The layout is
     set for this draw only, and the seeds' keys do not depend on the sharding, so results
     still do not depend on how the seeds are split over devices.
     """
@@ -451,8 +451,8 @@ class ES:
 
     A generation's episodes take turns on `candidate_lanes` lanes per seed, shared by the
     seeds trained side by side (`envs.queued_episode_returns`): with one lane per candidate, a
-    generation lasted its longest episode. es at 100 seeds trained 2.7x as fast, es-best 2.0x,
-    vanilla-ea2c 1.8x (benchmarks/README.md); each candidate's episode is the same either way.
+    generation lasted its longest episode (benchmarks/LOG.md has the gain); each candidate's
+    episode is the same either way.
     """
 
     def __init__(

@@ -307,7 +307,7 @@ class EvolutionaryHybrid:
     The state keeps the key the next population spawns from, not the population: `step`
     spawns it first (`population(state)`, the same learners either way). Carrying 50 learners
     (parameters and both Adam states) between iterations cost copies, selects and per-leaf
-    slices in the runner's loops: about 1 s of ea2c's 5.3 s compile (benchmarks/README.md).
+    slices in the runner's loops, a fifth of ea2c's compile (benchmarks/LOG.md).
 
     Exploration options: with novelty, the parent is the member with the best mix of return
     and novelty ranks (the descriptor is the mean final observation of the episodes its

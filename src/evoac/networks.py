@@ -102,9 +102,8 @@ def forward(net: MLP, variables: Any, x: jax.Array) -> jax.Array:
     """`net.apply(variables, x)` without dot products, for evaluation and ES candidates.
 
     An evaluation runs one policy's weights on many episodes side by side; there XLA's CPU
-    dot is slower than multiply-adds, which fuse into the layers' other elementwise work:
-    es-best's evaluation at 100 seeds ran 1.2x to 1.3x as fast this way, and ES candidates
-    taking turns on a few lanes (`envs.queued_episode_returns`) about 1.1x. Gradients must go
+    dot is slower than multiply-adds, which fuse into the layers' other elementwise work
+    (evaluations and ES candidates ran faster so; benchmarks/LOG.md). Gradients must go
     through `net.apply` or `batch_apply` (the backward of these multiply-adds is far slower).
     They agree to rounding.
     """
@@ -139,8 +138,8 @@ def _dense_grads(
     """Gradients of `_dense` for the output cotangent `dy`: kernel, bias, and (if asked) x.
 
     The kernel's gradient is a contraction over every step: one dot, which XLA's CPU runs
-    7x as fast as products and sums per unit at 50 learners x 200 steps (those products are
-    written out whole before a reduction reads them).
+    far faster than products and sums per unit (those products are written out whole before
+    a reduction reads them).
     """
     steps = tuple(range(x.ndim - 1))
     dkernel = jnp.tensordot(x, dy, axes=(steps, steps))
@@ -155,8 +154,8 @@ def batch_apply(net: MLP) -> Any:
     with respect to the `"params"` (zero for the `"obs_norm"` statistics, as with `apply`; no
     gradient reaches `x`). The forward runs each layer as `_dense` does (multiply-adds where
     a side is narrow, whose autodiff would be slow); the backward reuses the forward's layer
-    inputs and takes every contraction as one dot (`_dense_grads`): an A2C update at 50
-    learners takes 1.0 ms so and 1.8 ms under autodiff of `apply` (benchmarks/README.md).
+    inputs and takes every contraction as one dot (`_dense_grads`), faster than autodiff of
+    `apply` (benchmarks/LOG.md).
     """
     act, act_grad = ACTIVATIONS[net.activation], ACTIVATION_GRADS[net.activation]
     depth = len(net.hidden_sizes)
