@@ -123,3 +123,18 @@ def make_run():
     """`make_run(algo, per_iteration, hits, solves, budget_iterations, variant="")`: the
     results of a finished run built by hand (see `finished_run`)."""
     return finished_run
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory):
+    """3 seeds of A2C trained briefly: policies whose returns still vary (about 10 to 150)."""
+    from evoac.registry import build_config
+    from evoac.runner import RunConfig, train
+
+    out = tmp_path_factory.mktemp("trained") / "a2c"
+    run = RunConfig(
+        algo="a2c", num_seeds=3, max_episodes=60, eval_every=20, eval_episodes=5,
+        early_stop=False,
+    )  # fmt: skip
+    train(run, build_config("a2c"), out=out, progress=False)
+    return out
