@@ -21,6 +21,7 @@ from evoac.hybrids import (
     VanillaEA2CConfig,
     VanillaHybrid,
 )
+from evoac.ppo import PPO, PPOConfig
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,24 @@ register(
             "paper": "critic 10 ReLU units, gamma 0.99, Adam 0.01, 1 episode/update",
             "tuned": "critic Adam 0.03 (scripts/sweeps/a2c.md)",
         },
+        default_max_episodes=1000,
+    )
+)
+register(
+    AlgorithmEntry(
+        name="ppo",
+        description="proximal policy optimisation, CleanRL's classic-control settings",
+        config_cls=PPOConfig,
+        build=PPO,
+        # No paper setting exists: `paper` (the runner's default preset) is CleanRL's too.
+        presets={"cleanrl": {}, "paper": {}},
+        preset_descriptions={
+            "cleanrl": "4 envs x 128 steps, 4 epochs x 4 minibatches, Adam 2.5e-4 annealed, "
+            "clip 0.2, GAE 0.95, 64x64 tanh (CleanRL ppo.py)",
+            "paper": "the cleanrl preset (the paper has no PPO)",
+        },
+        # About 1000 iterations (512k steps, CleanRL's 500k) on CartPole-v1, where an
+        # iteration counts as max(1, 512 // horizon) = 1 episode in the runner's budget.
         default_max_episodes=1000,
     )
 )

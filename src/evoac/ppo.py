@@ -1,0 +1,402 @@
+"""Proximal policy optimisation (Schulman et al. 2017), as CleanRL's `ppo.py` runs it.
+
+An iteration is one rollout of `num_envs` environments for `num_steps` steps each, then
+`update_epochs` passes over the batch in `num_minibatches` shuffled minibatches, each one Adam
+step (global gradient-norm clip, optionally a linearly annealed learning rate) on
+
+    policy:  mean[max(-A * ratio, -A * clip(ratio, 1 - clip_coef, 1 + clip_coef))]
+    value:   vf_coef * 0.5 * mean[(V(s) - R)^2]      (clipped around the old V: clip_vloss)
+    entropy: -ent_coef * mean[entropy]
+
+with GAE(gamma, gae_lambda) advantages `A` (standardised per minibatch: norm_adv) and returns
+`R = A + V_old(s)`. The environments auto-reset (gymnax `env.step`) and the carry keeps their
+states and last observations, so episodes run on across iterations. `terminated` and
+`truncated` stay apart: a termination cuts the value, a truncation bootstraps `V` of the
+episode's final observation.
+
+Accounting. `train/steps` is `num_envs * num_steps`, every iteration. `train/episodes` counts
+the episodes that finished within the rollout; one still running at its end is counted in the
+iteration it finishes in. `train/return_mean` and `train/return_max` are over the episodes
+finished this iteration; where none finished they repeat each environment's most recently
+finished episode (a first hit is never claimed that an earlier iteration did not report), and
+before any episode finished they are `NO_RETURN`, the lowest float32 (finite: the runner reads
+a non-finite metric as divergence). `episodes_per_iteration` is only the expected count once
+episodes last the horizon, `max(1, num_envs * num_steps // horizon)`: what the runner sizes
+budgets with until it has step budgets.
+
+Actions go through `self.distribution` only (`sample`, `log_prob_and_entropy`,
+`log_prob_and_entropy_fn`), so any distribution with that interface works unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from evoac import distributions, exploration, networks
+from evoac.algorithm import (
+    LOSSES,
+    TRAIN_EPISODES,
+    TRAIN_RETURN_MAX,
+    TRAIN_RETURN_MEAN,
+    TRAIN_STEPS,
+)
+from evoac.config import option
+from evoac.envs import EvoacError, env_dims
+from evoac.exploration import ObsNormSettings
+
+NO_RETURN = float(jnp.finfo(jnp.float32).min)
+"""`train/return_mean` and `train/return_max` before any training episode has finished."""
+
+
+@dataclass(frozen=True)
+class PPOConfig(ObsNormSettings):
+    actor_hidden: tuple[int, ...] = option((64, 64), "actor hidden layer sizes", low=1)
+    critic_hidden: tuple[int, ...] = option((64, 64), "critic hidden layer sizes", low=1)
+    activation: str = option("tanh", "hidden activation", choices=("relu", "tanh"))
+    num_envs: int = option(4, "environments stepped side by side in a rollout", low=1)
+    num_steps: int = option(128, "steps of each environment per rollout", low=1)
+    learning_rate: float = option(2.5e-4, "Adam learning rate", low=0.0, low_open=True)
+    anneal_lr: bool = option(True, "anneal the learning rate linearly towards 0")
+    anneal_iterations: int = option(
+        1000, "anneal_lr: iterations over which the rate falls to 0 (then stays)", low=1
+    )
+    gamma: float = option(0.99, "discount factor", low=0.0, high=1.0)
+    gae_lambda: float = option(0.95, "GAE lambda", low=0.0, high=1.0)
+    num_minibatches: int = option(4, "minibatches per epoch", low=1)
+    update_epochs: int = option(4, "passes over the rollout per iteration", low=1)
+    norm_adv: bool = option(True, "standardise advantages within each minibatch")
+    clip_coef: float = option(0.2, "surrogate clipping coefficient", low=0.0, low_open=True)
+    clip_vloss: bool = option(True, "clip the value loss around the rollout's values")
+    ent_coef: float = option(0.01, "weight of the entropy bonus", low=0.0)
+    vf_coef: float = option(0.5, "weight of the value loss", low=0.0, low_open=True)
+    max_grad_norm: float = option(0.5, "global gradient-norm clip (0: no clip)", low=0.0)
+
+
+class PPOState(struct.PyTreeNode):
+    actor_params: Any
+    critic_params: Any
+    opt_state: Any
+    """One Adam over `{"actor": ..., "critic": ...}` (the gradient norm is clipped jointly)."""
+    env_state: Any  # [num_envs]
+    obs: jax.Array  # [num_envs, obs_dim]: the next rollout's first observations
+    episode_return: jax.Array  # [num_envs]: return so far of each running episode
+    last_return: jax.Array  # [num_envs]: return of each env's last finished episode
+    finished_any: jax.Array  # [num_envs] bool: whether `last_return` holds one
+
+
+class Rollout(struct.PyTreeNode):
+    """`num_steps` steps of `num_envs` environments, leading axes `[step, env]`."""
+
+    obs: jax.Array
+    actions: jax.Array
+    log_probs: jax.Array
+    rewards: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array  # the time limit cut, and not terminated
+    next_obs: jax.Array  # the observation after the step, before any reset
+    ended_return: jax.Array  # the episode's return where the step ended one, else 0
+
+
+def gae(
+    rewards: jax.Array,
+    values: jax.Array,
+    next_values: jax.Array,
+    terminated: jax.Array,
+    truncated: jax.Array,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[jax.Array, jax.Array]:
+    """GAE advantages and returns `(A, A + values)`, arrays `[step, ...]`.
+
+    `next_values[t]` is V of the observation after step `t` (the final one where an episode
+    ended): `delta_t = r_t + gamma * (1 - terminated_t) * next_values[t] - values[t]`, and
+    `A_t = delta_t + gamma * lambda * A_{t+1}` unless an episode ended at `t` (terminated or
+    truncated). A truncation thus bootstraps, a termination does not, and the last step of
+    the rollout bootstraps its successor.
+    """
+    deltas = rewards + gamma * jnp.where(terminated, 0.0, next_values) - values
+    carries_on = ~(terminated | truncated)
+
+    def back(following, step):
+        delta, on = step
+        advantage = delta + gamma * gae_lambda * jnp.where(on, following, 0.0)
+        return advantage, advantage
+
+    _, advantages = jax.lax.scan(
+        back, jnp.zeros_like(deltas[0]), (deltas, carries_on), reverse=True
+    )
+    return advantages, advantages + values
+
+
+def clipped_surrogate(
+    log_probs: jax.Array, old_log_probs: jax.Array, advantages: jax.Array, clip_coef: float
+) -> jax.Array:
+    """PPO's clipped policy loss (to minimise), averaged over the steps."""
+    ratio = jnp.exp(log_probs - old_log_probs)
+    clipped = jnp.clip(ratio, 1.0 - clip_coef, 1.0 + clip_coef)
+    return jnp.maximum(-advantages * ratio, -advantages * clipped).mean()
+
+
+class PPO:
+    """PPO learner (an `evoac.algorithm.Learner`): static settings here, all changing data in
+    `PPOState`; `step` is one rollout and its update epochs."""
+
+    name: ClassVar[str] = "ppo"
+    config_cls: ClassVar[type] = PPOConfig
+
+    def __init__(self, config: PPOConfig, env: Any, env_params: Any, horizon: int):
+        batch = config.num_envs * config.num_steps
+        if batch % config.num_minibatches:
+            raise EvoacError(
+                f"num_envs * num_steps = {batch} is not divisible by "
+                f"num_minibatches = {config.num_minibatches}"
+            )
+        self.config = config
+        self.env, self.env_params, self.horizon = env, env_params, horizon
+        self.obs_dim, _ = env_dims(env, env_params)
+        self.distribution = distributions.for_env(env, env_params)
+        norm = (config.obs_norm, config.obs_norm_clip)
+        self.actor = networks.make_actor(
+            config.actor_hidden, self.distribution.out_dim, config.activation, *norm
+        )
+        self.critic = networks.make_critic(config.critic_hidden, config.activation, *norm)
+        self.actor_scores = self.distribution.log_prob_and_entropy_fn(self.actor)
+        self.critic_batch = networks.batch_apply(self.critic)
+        self.minibatch_size = batch // config.num_minibatches
+        self.optimizer = self._optimizer()
+        self.steps_per_iteration = batch
+        self.episodes_per_iteration = max(1, batch // horizon)
+        self.episodes_per_update = self.episodes_per_iteration
+        self.parallel_episodes = config.num_envs
+        self.episode_sources = ("ppo_episode",)
+
+    def _optimizer(self) -> optax.GradientTransformation:
+        cfg = self.config
+        updates_per_iteration = cfg.update_epochs * cfg.num_minibatches
+
+        def rate(count):  # CleanRL's: lr * (1 - iteration / anneal_iterations), per iteration
+            done = (count // updates_per_iteration) / cfg.anneal_iterations
+            return cfg.learning_rate * jnp.maximum(0.0, 1.0 - done)
+
+        adam = optax.adam(rate if cfg.anneal_lr else cfg.learning_rate, eps=1e-5)
+        if cfg.max_grad_norm > 0:
+            return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
+        return adam
+
+    # ---- the Learner members ----------------------------------------------------------------
+
+    def init(self, key: jax.Array) -> PPOState:
+        actor_key, critic_key = jax.random.split(key)
+        actor_params = networks.init_params(self.actor, actor_key, self.obs_dim)
+        return self.init_from_actor(actor_params, critic_key)
+
+    def init_from_actor(self, actor_params: Any, key: jax.Array) -> PPOState:
+        """A fresh critic, optimiser and set of running environments around an actor."""
+        critic_key, env_key = jax.random.split(key)
+        critic_params = networks.init_params(self.critic, critic_key, self.obs_dim)
+        env_keys = jax.random.split(env_key, self.config.num_envs)
+        obs, env_state = jax.vmap(self.env.reset, in_axes=(0, None))(env_keys, self.env_params)
+        zeros = jnp.zeros((self.config.num_envs,), jnp.float32)
+        return PPOState(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            opt_state=self.optimizer.init(self._trainable(actor_params, critic_params)),
+            env_state=env_state,
+            obs=obs,
+            episode_return=zeros,
+            last_return=zeros,
+            finished_any=jnp.zeros((self.config.num_envs,), bool),
+        )
+
+    def policy_params(self, state: PPOState) -> Any:
+        return state.actor_params
+
+    def actor_params(self, state: PPOState) -> Any:
+        return state.actor_params
+
+    def with_actor(
+        self, state: PPOState, actor_params: Any, reset_optimizer: bool = False
+    ) -> PPOState:
+        """`state` with its actor replaced; the actor's Adam moments restarted only with
+        `reset_optimizer` (the critic's moments and the step count, hence the learning rate's
+        schedule, are kept)."""
+        state = state.replace(actor_params=actor_params)
+        if not reset_optimizer:
+            return state
+        fresh = self.optimizer.init(self._trainable(actor_params, state.critic_params))
+
+        def pick(path, new, old):
+            return new if jax.tree_util.DictKey("actor") in path else old
+
+        return state.replace(
+            opt_state=jax.tree_util.tree_map_with_path(pick, fresh, state.opt_state)
+        )
+
+    def with_obs_stats(self, state: PPOState, stats: Any) -> PPOState:
+        """`state` with the observation statistics of actor and critic (shared) replaced."""
+        return state.replace(
+            actor_params=exploration.set_obs_stats(state.actor_params, stats),
+            critic_params=exploration.set_obs_stats(state.critic_params, stats),
+        )
+
+    @staticmethod
+    def _trainable(actor_params: Any, critic_params: Any) -> dict:
+        return {"actor": actor_params, "critic": critic_params}
+
+    # ---- rollout ----------------------------------------------------------------------------
+
+    def rollout(self, state: PPOState, key: jax.Array) -> tuple[PPOState, Rollout]:
+        """`num_steps` steps of every environment from where the last rollout stopped."""
+        step_env = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))
+
+        def one_step(carry, step_key):
+            env_state, obs, running = carry
+            policy_key, env_key = jax.random.split(step_key)
+            outputs = networks.apply(self.actor, state.actor_params, obs)
+            actions = self.distribution.sample(policy_key, outputs)
+            log_probs = self.distribution.log_prob_and_entropy(outputs, actions)[0]
+            env_keys = jax.random.split(env_key, self.config.num_envs)
+            next_obs, env_state, reward, terminated, truncated, info = step_env(
+                env_keys, env_state, actions, self.env_params
+            )
+            reward = reward.astype(jnp.float32)
+            ended = terminated | truncated
+            running = running + reward
+            row = Rollout(
+                obs=obs,
+                actions=actions,
+                log_probs=log_probs,
+                rewards=reward,
+                terminated=terminated,
+                truncated=truncated & ~terminated,
+                next_obs=info["final_observation"],
+                ended_return=jnp.where(ended, running, 0.0),
+            )
+            return (env_state, next_obs, jnp.where(ended, 0.0, running)), row
+
+        carry = (state.env_state, state.obs, state.episode_return)
+        keys = jax.random.split(key, self.config.num_steps)
+        (env_state, obs, running), batch = jax.lax.scan(one_step, carry, keys)
+        return state.replace(env_state=env_state, obs=obs, episode_return=running), batch
+
+    def episode_metrics(self, state: PPOState, batch: Rollout) -> tuple[PPOState, dict]:
+        """The accounting of the module docstring, and each env's last finished return."""
+        ended = batch.terminated | batch.truncated
+        count = ended.sum()
+        returns = batch.ended_return
+        step_index = jnp.arange(ended.shape[0])[:, None]
+        last_end = jnp.max(jnp.where(ended, step_index, -1), axis=0)  # [env], -1: none
+        latest = jnp.take_along_axis(returns, jnp.maximum(last_end, 0)[None], axis=0)[0]
+        finished = last_end >= 0
+        last_return = jnp.where(finished, latest, state.last_return)
+        finished_any = state.finished_any | finished
+        state = state.replace(last_return=last_return, finished_any=finished_any)
+
+        def over(mask, values):
+            some = mask.any()
+            mean = jnp.where(mask, values, 0.0).sum() / jnp.maximum(mask.sum(), 1)
+            best = jnp.where(mask, values, -jnp.inf).max()
+            return some, mean, best
+
+        some_now, mean_now, max_now = over(ended, returns)
+        some_ever, mean_last, max_last = over(finished_any, last_return)
+        fallback_mean = jnp.where(some_ever, mean_last, NO_RETURN)
+        fallback_max = jnp.where(some_ever, max_last, NO_RETURN)
+        metrics = {
+            TRAIN_EPISODES: count.astype(jnp.int32),
+            TRAIN_STEPS: jnp.int32(self.steps_per_iteration),
+            TRAIN_RETURN_MEAN: jnp.where(some_now, mean_now, fallback_mean),
+            TRAIN_RETURN_MAX: jnp.where(some_now, max_now, fallback_max),
+        }
+        return state, metrics
+
+    # ---- update -----------------------------------------------------------------------------
+
+    def loss(self, params: dict, minibatch: dict) -> tuple[jax.Array, dict]:
+        """PPO's loss on a flat minibatch of steps, and its parts."""
+        cfg = self.config
+        log_probs, entropy = self.actor_scores(
+            params["actor"], minibatch["obs"], minibatch["actions"]
+        )
+        advantages = minibatch["advantages"]
+        if cfg.norm_adv:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        policy_loss = clipped_surrogate(
+            log_probs, minibatch["log_probs"], advantages, cfg.clip_coef
+        )
+        values = self.critic_batch(params["critic"], minibatch["obs"])[..., 0]
+        returns, old_values = minibatch["returns"], minibatch["values"]
+        value_loss = (values - returns) ** 2
+        if cfg.clip_vloss:
+            clipped = old_values + jnp.clip(values - old_values, -cfg.clip_coef, cfg.clip_coef)
+            value_loss = jnp.maximum(value_loss, (clipped - returns) ** 2)
+        value_loss = 0.5 * value_loss.mean()
+        entropy = entropy.mean()
+        log_ratio = log_probs - minibatch["log_probs"]
+        parts = {
+            "policy": policy_loss,
+            "value": value_loss,
+            "entropy": entropy,
+            "approx_kl": ((jnp.exp(log_ratio) - 1.0) - log_ratio).mean(),
+            "clipfrac": (jnp.abs(jnp.exp(log_ratio) - 1.0) > cfg.clip_coef).mean(),
+        }
+        return policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_loss, parts
+
+    def update(self, state: PPOState, batch: Rollout, key: jax.Array) -> tuple[PPOState, dict]:
+        """`update_epochs` epochs of shuffled minibatch Adam steps on one rollout."""
+        cfg = self.config
+        values = self.critic_batch(state.critic_params, batch.obs)[..., 0]
+        next_values = self.critic_batch(state.critic_params, batch.next_obs)[..., 0]
+        advantages, returns = gae(
+            batch.rewards, values, next_values, batch.terminated, batch.truncated,
+            cfg.gamma, cfg.gae_lambda,
+        )  # fmt: skip
+        data = {
+            "obs": batch.obs,
+            "actions": batch.actions,
+            "log_probs": batch.log_probs,
+            "advantages": advantages,
+            "returns": returns,
+            "values": values,
+        }
+        data = jax.tree.map(lambda x: x.reshape(self.steps_per_iteration, *x.shape[2:]), data)
+        grad = jax.grad(self.loss, has_aux=True)
+
+        def minibatch_step(carry, minibatch):
+            params, opt_state = carry
+            grads, parts = grad(params, minibatch)
+            updates, opt_state = self.optimizer.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), opt_state), parts
+
+        def epoch(carry, epoch_key):
+            order = jax.random.permutation(epoch_key, self.steps_per_iteration)
+            shuffled = jax.tree.map(
+                lambda x: x[order].reshape(cfg.num_minibatches, self.minibatch_size, *x.shape[1:]),
+                data,
+            )
+            return jax.lax.scan(minibatch_step, carry, shuffled)
+
+        params = self._trainable(state.actor_params, state.critic_params)
+        keys = jax.random.split(key, cfg.update_epochs)
+        (params, opt_state), parts = jax.lax.scan(epoch, (params, state.opt_state), keys)
+        state = state.replace(
+            actor_params=params["actor"], critic_params=params["critic"], opt_state=opt_state
+        )
+        return state, {LOSSES + name: value.mean() for name, value in parts.items()}
+
+    def step(self, state: PPOState, key: jax.Array) -> tuple[PPOState, dict]:
+        rollout_key, update_key = jax.random.split(key)
+        stats = exploration.get_obs_stats(state.actor_params)
+        state, batch = self.rollout(state, rollout_key)
+        state, metrics = self.update(state, batch, update_key)
+        if self.config.obs_norm:  # the update used the statistics the rollout was sampled with
+            moments = exploration.batch_moments(batch.obs, jnp.ones(batch.obs.shape[:-1], bool))
+            state = self.with_obs_stats(state, exploration.update_obs_stats(stats, moments))
+        state, accounting = self.episode_metrics(state, batch)
+        return state, metrics | accounting
