@@ -63,8 +63,12 @@ def test_every_algorithm_satisfies_the_contract(name, cartpole):
     host = {key: np.asarray(metrics[key]) for key in required}
     assert all(value.shape == (2, 2) for value in host.values())  # [seed, iteration]
     episodes, steps = host[TRAIN_EPISODES], host[TRAIN_STEPS]
-    np.testing.assert_array_equal(episodes, algo.episodes_per_iteration)
-    assert (8 * episodes <= steps).all() and (steps <= spec.horizon * episodes).all()
+    if hasattr(algo, "steps_per_iteration"):  # a fixed-length rollout (PPO): finished episodes
+        np.testing.assert_array_equal(steps, algo.steps_per_iteration)
+        assert (8 * episodes <= steps).all()
+    else:
+        np.testing.assert_array_equal(episodes, algo.episodes_per_iteration)
+        assert (8 * episodes <= steps).all() and (steps <= spec.horizon * episodes).all()
     assert (host[TRAIN_RETURN_MEAN] <= host[TRAIN_RETURN_MAX] + 1e-4).all()
     if len(sources) > 1:
         best = np.max([host[source_return_max(source)] for source in sources], axis=0)
