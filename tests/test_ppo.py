@@ -1,0 +1,255 @@
+"""PPO: GAE and the loss against plain implementations, the rollout's accounting, the
+optimiser reset a hybrid asks for, learning CartPole-v1, and a run through the runner."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evoac.algorithm import (
+    LOSSES,
+    TRAIN_EPISODES,
+    TRAIN_RETURN_MAX,
+    TRAIN_RETURN_MEAN,
+    TRAIN_STEPS,
+    Learner,
+)
+from evoac.envs import make_env
+from evoac.ppo import NO_RETURN, PPO, PPOConfig, clipped_surrogate, gae
+from evoac.registry import build_config
+
+
+def make_ppo(env_id="CartPole-v1", horizon=None, **overrides):
+    env, env_params, spec = make_env(env_id)
+    horizon = horizon or spec.horizon
+    env_params = env_params.replace(max_steps_in_episode=horizon)
+    return PPO(dataclasses.replace(PPOConfig(), **overrides), env, env_params, horizon)
+
+
+def gae_loop(rewards, values, next_values, terminated, truncated, gamma, lam):
+    steps, envs = rewards.shape
+    advantages = np.zeros((steps, envs))
+    for e in range(envs):
+        following = 0.0
+        for t in reversed(range(steps)):
+            if terminated[t, e]:
+                delta = rewards[t, e] - values[t, e]
+            else:
+                delta = rewards[t, e] + gamma * next_values[t, e] - values[t, e]
+            if terminated[t, e] or truncated[t, e]:
+                following = 0.0
+            following = delta + gamma * lam * following
+            advantages[t, e] = following
+    return advantages, advantages + values
+
+
+def test_gae_matches_a_python_loop_with_terminations_truncations_and_bootstrap():
+    rng = np.random.default_rng(0)
+    shape = (17, 3)
+    rewards, values, next_values = (rng.normal(size=shape).astype(np.float32) for _ in range(3))
+    terminated = rng.random(shape) < 0.15
+    truncated = rng.random(shape) < 0.15  # some steps both: the termination wins
+    truncated[-1, 0] = terminated[-1, 0] = False  # the rollout's end bootstraps
+    truncated[3, 1] = terminated[3, 1] = True
+    assert (terminated & truncated).any() and (truncated & ~terminated).any()
+    got = gae(rewards, values, next_values, terminated, truncated, 0.9, 0.8)
+    want = gae_loop(rewards, values, next_values, terminated, truncated, 0.9, 0.8)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(np.asarray(g), w, rtol=1e-5, atol=1e-5)
+    # lambda = 1, no ends: the discounted return plus the discounted bootstrap, minus V.
+    none = np.zeros(shape, bool)
+    next_values = np.concatenate([values[1:], next_values[-1:]])  # one episode runs on
+    advantages, _ = gae(rewards, values, next_values, none, none, 0.9, 1.0)
+    discounts = 0.9 ** np.arange(shape[0])
+    mc = (discounts[:, None] * rewards).sum(0) + 0.9 ** shape[0] * next_values[-1]
+    np.testing.assert_allclose(np.asarray(advantages[0]), mc - values[0], rtol=1e-4)
+
+
+def plain_loss(algo, params, mb):
+    """PPO's loss written out with flax's `apply` and a softmax."""
+    cfg = algo.config
+    logits = algo.actor.apply(params["actor"], mb["obs"])
+    log_softmax = jax.nn.log_softmax(logits)
+    log_probs = jnp.take_along_axis(log_softmax, mb["actions"][:, None], axis=1)[:, 0]
+    entropy = -(jnp.exp(log_softmax) * log_softmax).sum(-1).mean()
+    adv = mb["advantages"]
+    if cfg.norm_adv:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    ratio = jnp.exp(log_probs - mb["log_probs"])
+    surrogate = jnp.minimum(
+        adv * ratio, adv * jnp.clip(ratio, 1 - cfg.clip_coef, 1 + cfg.clip_coef)
+    )
+    values = algo.critic.apply(params["critic"], mb["obs"])[:, 0]
+    squared = (values - mb["returns"]) ** 2
+    if cfg.clip_vloss:
+        clipped = mb["values"] + jnp.clip(values - mb["values"], -cfg.clip_coef, cfg.clip_coef)
+        squared = jnp.maximum(squared, (clipped - mb["returns"]) ** 2)
+    return -surrogate.mean() - cfg.ent_coef * entropy + cfg.vf_coef * 0.5 * squared.mean()
+
+
+@pytest.mark.parametrize(
+    "env_id, options",
+    [
+        ("CartPole-v1", {}),  # two actions: the distribution's folded fast path
+        ("Acrobot-v1", {"norm_adv": False, "clip_vloss": False, "ent_coef": 0.1}),
+    ],
+)
+def test_loss_and_its_gradient_match_a_plain_autodiff_implementation(env_id, options):
+    algo = make_ppo(env_id, **options)
+    state = algo.init(jax.random.PRNGKey(0))
+    params = {"actor": state.actor_params, "critic": state.critic_params}
+    keys = jax.random.split(jax.random.PRNGKey(1), 6)
+    n = 64
+    obs = jax.random.normal(keys[0], (n, algo.obs_dim))
+    actions = jax.random.randint(keys[1], (n,), 0, algo.distribution.out_dim)
+    current = algo.distribution.log_prob_and_entropy(
+        algo.actor.apply(params["actor"], obs), actions
+    )
+    values = algo.critic.apply(params["critic"], obs)[:, 0]
+    mb = {
+        "obs": obs,
+        "actions": actions,
+        # ratios well inside and outside [0.8, 1.2], so both branches of the clip are taken
+        "log_probs": current[0] + 0.5 * jax.random.normal(keys[2], (n,)),
+        "advantages": jax.random.normal(keys[3], (n,)),
+        "returns": values + jax.random.normal(keys[4], (n,)),
+        "values": values + 0.5 * jax.random.normal(keys[5], (n,)),
+    }
+    total, parts = algo.loss(params, mb)
+    np.testing.assert_allclose(float(total), float(plain_loss(algo, params, mb)), rtol=1e-5)
+    assert 0.0 < float(parts["clipfrac"]) < 1.0
+    got = jax.grad(lambda p: algo.loss(p, mb)[0])(params)
+    want = jax.grad(lambda p: plain_loss(algo, p, mb))(params)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-4, atol=1e-6)
+
+
+def test_clipped_surrogate_takes_the_pessimistic_side():
+    old = jnp.zeros(4)
+    new = jnp.log(jnp.array([1.5, 1.5, 0.5, 0.5]))
+    adv = jnp.array([1.0, -1.0, 1.0, -1.0])
+    # ratio 1.5, A>0: clipped to 1.2; A<0: 1.5 counts; ratio 0.5, A>0: 0.5; A<0: 0.8.
+    expected = -np.mean([1.2, -1.5, 0.5, -0.8])
+    np.testing.assert_allclose(float(clipped_surrogate(new, old, adv, 0.2)), expected, rtol=1e-6)
+
+
+def test_rollout_counts_finished_episodes_only_and_carries_the_partial_ones():
+    # A 30-step limit, so that episodes end by truncation as well as by termination.
+    algo = make_ppo(horizon=30, num_envs=3, num_steps=25, num_minibatches=1)
+    state = algo.init(jax.random.PRNGKey(0))
+    rollout, accounting = jax.jit(algo.rollout), jax.jit(algo.episode_metrics)
+    running = np.zeros(3)  # CartPole pays 1 a step: an episode's return is its length
+    last = np.full(3, np.nan)
+    kinds = set()
+    for i in range(4):
+        start_obs = np.asarray(state.obs)
+        state, batch = rollout(state, jax.random.PRNGKey(10 + i))
+        state, metrics = accounting(state, batch)
+        assert int(metrics[TRAIN_STEPS]) == 3 * 25
+        np.testing.assert_array_equal(np.asarray(batch.obs[0]), start_obs)  # no restart
+        terminated, truncated = np.asarray(batch.terminated), np.asarray(batch.truncated)
+        assert not (terminated & truncated).any()
+        kinds |= {"terminated"} if terminated.any() else set()
+        kinds |= {"truncated"} if truncated.any() else set()
+        finished = []
+        for t in range(25):
+            running += 1
+            for e in np.flatnonzero(terminated[t] | truncated[t]):
+                assert running[e] <= 30
+                finished.append(running[e])
+                last[e], running[e] = running[e], 0
+        np.testing.assert_allclose(np.asarray(state.episode_return), running)
+        assert int(metrics[TRAIN_EPISODES]) == len(finished)
+        np.testing.assert_allclose(float(metrics[TRAIN_RETURN_MEAN]), np.mean(finished), 1e-6)
+        assert float(metrics[TRAIN_RETURN_MAX]) == max(finished)
+        # The observation after a step that ended an episode is its final one, not the reset.
+        ended = terminated | truncated
+        next_obs, obs = np.asarray(batch.next_obs), np.asarray(batch.obs)
+        np.testing.assert_array_equal(next_obs[:-1][~ended[:-1]], obs[1:][~ended[:-1]])
+        assert (next_obs[:-1][ended[:-1]] != obs[1:][ended[:-1]]).any(-1).all()
+    assert kinds == {"terminated", "truncated"}
+    np.testing.assert_array_equal(np.asarray(state.last_return), last)
+
+
+def test_iterations_without_a_finished_episode_report_the_last_finished_returns():
+    algo = make_ppo(num_envs=2, num_steps=4)  # CartPole-v1 never ends in 4 steps from a reset
+    state = algo.init(jax.random.PRNGKey(0))
+    rollout, accounting = jax.jit(algo.rollout), jax.jit(algo.episode_metrics)
+    state, metrics = accounting(*rollout(state, jax.random.PRNGKey(1)))
+    assert int(metrics[TRAIN_EPISODES]) == 0
+    assert float(metrics[TRAIN_RETURN_MEAN]) == float(metrics[TRAIN_RETURN_MAX]) == NO_RETURN
+    assert np.isfinite(NO_RETURN)
+    seen = False
+    for i in range(40):
+        before = np.asarray(state.last_return), np.asarray(state.finished_any)
+        state, metrics = accounting(*rollout(state, jax.random.PRNGKey(2 + i)))
+        if int(metrics[TRAIN_EPISODES]) == 0 and before[1].any():
+            previous = before[0][before[1]]
+            np.testing.assert_allclose(float(metrics[TRAIN_RETURN_MEAN]), previous.mean(), 1e-6)
+            assert float(metrics[TRAIN_RETURN_MAX]) == previous.max()
+            seen = True
+    assert seen
+
+
+def test_ppo_is_a_learner_and_resetting_its_optimizer_keeps_the_critics_moments():
+    algo = make_ppo(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1)
+    assert isinstance(algo, Learner) and algo.name == "ppo"
+    assert algo.episodes_per_iteration == algo.episodes_per_update == 1
+    state = algo.init(jax.random.PRNGKey(0))
+    state, metrics = jax.jit(algo.step)(state, jax.random.PRNGKey(1))
+    assert {LOSSES + n for n in ("policy", "value", "entropy", "approx_kl")} <= set(metrics)
+    other = algo.init(jax.random.PRNGKey(2)).actor_params
+    kept = algo.with_actor(state, other)
+    assert kept.opt_state is state.opt_state
+    reset = algo.with_actor(state, other, reset_optimizer=True)
+    adam = reset.opt_state[1][0]  # chain(clip, adam): adam's ScaleByAdamState
+    old = state.opt_state[1][0]
+    assert all(not np.asarray(x).any() for x in jax.tree.leaves(adam.mu["actor"]))
+    critic_moments = zip(
+        jax.tree.leaves(adam.mu["critic"]), jax.tree.leaves(old.mu["critic"]), strict=True
+    )
+    for new, before in critic_moments:
+        np.testing.assert_array_equal(np.asarray(new), np.asarray(before))
+    assert int(adam.count) == int(old.count)  # the learning-rate schedule goes on
+
+
+def test_presets_are_cleanrls_classic_control_defaults():
+    config = build_config("ppo", "cleanrl")
+    assert config == build_config("ppo") == PPOConfig()
+    assert (config.num_envs, config.num_steps, config.learning_rate) == (4, 128, 2.5e-4)
+    assert (config.num_minibatches, config.update_epochs, config.clip_coef) == (4, 4, 0.2)
+    assert (config.ent_coef, config.vf_coef, config.max_grad_norm) == (0.01, 0.5, 0.5)
+    assert (config.gamma, config.gae_lambda, config.anneal_lr) == (0.99, 0.95, True)
+
+
+@pytest.mark.slow
+def test_ppo_learns_cartpole_v1():
+    algo = make_ppo(anneal_iterations=120)
+
+    def train(key):
+        init_key, key = jax.random.split(key)
+        return jax.lax.scan(algo.step, algo.init(init_key), jax.random.split(key, 120))[1]
+
+    metrics = jax.jit(jax.vmap(train))(jax.random.split(jax.random.PRNGKey(0), 3))
+    late = np.asarray(metrics[TRAIN_RETURN_MEAN])[:, -10:].mean()
+    assert late > 150, late  # a random policy's episodes last about 22 steps
+    np.testing.assert_array_equal(np.asarray(metrics[TRAIN_STEPS]), 512)
+
+
+def test_a_run_through_the_runner(tmp_path):
+    from evoac.runner import RunConfig, train
+
+    run = RunConfig(
+        algo="ppo",
+        env_id="CartPole-v1",
+        num_seeds=2,
+        max_episodes=20,
+        eval_every=10,
+        eval_episodes=3,
+        early_stop=False,
+    )
+    summary = train(run, out=tmp_path / "run", progress=False)
+    assert len(summary["per_seed"]) == 2
+    assert (tmp_path / "run" / "curves.csv").exists()
