@@ -253,3 +253,22 @@ def test_a_run_through_the_runner(tmp_path):
     summary = train(run, out=tmp_path / "run", progress=False)
     assert len(summary["per_seed"]) == 2
     assert (tmp_path / "run" / "curves.csv").exists()
+
+
+def test_a_hybrid_drives_ppo_through_the_learner_members():
+    from evoac.hybrids import Composition, VanillaHybrid, VanillaSettings
+
+    @dataclasses.dataclass(frozen=True)
+    class VanillaPPOConfig(VanillaSettings, PPOConfig):
+        pass
+
+    env, env_params, spec = make_env("CartPole-v1")
+    config = VanillaPPOConfig(population_size=4, num_envs=2, num_steps=32, update_epochs=1)
+    algo = Composition(VanillaHybrid, PPO)(config, env, env_params, spec.horizon)
+
+    def run(key):
+        return jax.lax.scan(algo.step, algo.init(key), jax.random.split(key, 2))[1]
+
+    metrics = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(0), 2))
+    assert np.isfinite(np.asarray(metrics[TRAIN_RETURN_MEAN])).all()
+    assert "train/return_max/ppo_episode" in metrics
