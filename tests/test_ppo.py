@@ -272,3 +272,17 @@ def test_a_hybrid_drives_ppo_through_the_learner_members():
     metrics = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(0), 2))
     assert np.isfinite(np.asarray(metrics[TRAIN_RETURN_MEAN])).all()
     assert "train/return_max/ppo_episode" in metrics
+
+
+def test_obs_norm_folds_every_rollout_observation_into_both_networks_statistics():
+    algo = make_ppo("Acrobot-v1", obs_norm=True, num_envs=2, num_steps=16, update_epochs=1)
+    state = algo.init(jax.random.PRNGKey(0))
+    step = jax.jit(algo.step)
+    for i in range(2):
+        state, _ = step(state, jax.random.PRNGKey(i))
+    stats = state.actor_params["obs_norm"]
+    assert float(stats["count"]) == 2 * 2 * 16
+    critic_stats = state.critic_params["obs_norm"]
+    for a, c in zip(jax.tree.leaves(stats), jax.tree.leaves(critic_stats), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    assert not np.allclose(np.asarray(stats["mean"]), 0.0)
