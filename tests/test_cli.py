@@ -49,7 +49,7 @@ BAD_INPUTS = {
     "negative-seed-group": (["a2c", "--seed-group", "-1"], ["seed_group=-1", ">= 0"]),
     "negative-max-episodes": (
         ["a2c", "--max-episodes", "-1"],
-        ["--max-episodes '-1'", "max_episodes=-1", ">= 1"],
+        ["--max-episodes '-1'", "max_episodes=-1", ">= 0"],
     ),
     "devices-not-int": (["a2c", "--devices", "x"], ["--devices 'x'", "integer"]),
     "zero-eval-episodes": (["a2c", "--eval-episodes=0"], ["--eval-episodes '0'", ">= 1"]),

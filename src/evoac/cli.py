@@ -91,7 +91,8 @@ def _with_run_options(command: typing.Callable) -> typing.Callable:
             continue
         hint, default, text = hints[field.name], field.default, field.metadata["help"]
         if field.name == "max_episodes":  # None: the algorithm's own budget
-            hint, default, text = hint | None, None, f"{text} [the algorithm's default]"
+            text = f"{text} [the algorithm's default; none with --max-steps]"
+            hint, default = hint | None, None
         flags = [RUN_FLAGS[field.name]] if field.name in RUN_FLAGS else []
         choices = field.metadata.get("choices")
         metavar = f"[{'|'.join(map(str, choices))}]" if choices else None
@@ -176,8 +177,8 @@ def train(
             )
         overrides["strategy"] = strategy
     config = build_config(algo, run["preset"], overrides)
-    if run["max_episodes"] is None:
-        run["max_episodes"] = entry.default_max_episodes
+    if run["max_episodes"] is None:  # a step budget alone is not cut by a default one
+        run["max_episodes"] = 0 if run["max_steps"] else entry.default_max_episodes
     if out is None:
         out = Path("runs") / f"{algo}-{run['env_id']}-{datetime.now():%Y%m%d-%H%M%S}"
     summary = run_training(

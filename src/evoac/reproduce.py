@@ -332,17 +332,16 @@ def report(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Path]:
             path = fig_dir / f"{tag}-{x}.png"
             paths[f"{tag}-{x}"] = plots.learning_curve(run, path, x)
     paths["comparison"] = plots.comparison(runs, fig_dir / "comparison.png", log_x=True)
-    paths["comparison-iterations"] = plots.comparison(
-        runs, fig_dir / "comparison-iterations.png", "iterations"
-    )
+    for x in ("iterations", "steps"):
+        paths[f"comparison-{x}"] = plots.comparison(runs, fig_dir / f"comparison-{x}.png", x)
     paths["first_hit"] = plots.first_hit_distribution(runs, fig_dir / "first-hit-distribution.png")
-    for unit, log_x in (("episodes", True), ("iterations", True)):
+    for unit in UNITS:
         name = f"survival-{unit}"
         paths[name] = plots.survival(
             survival_series(runs, unit),
             fig_dir / f"{name}.png",
-            f"training {unit}" if unit == "episodes" else unit,
-            log_x=log_x,
+            f"training {unit}" if unit != "iterations" else unit,
+            log_x=True,
             title=env,
         )
     return paths

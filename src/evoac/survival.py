@@ -69,17 +69,23 @@ def budget(run: RunResults, unit: str) -> float:
     """How far every seed of the run was followed in `unit`, had it not stopped early.
 
     Episodes: the training-episode budget; iterations: the iterations that budget holds;
-    steps: the fewest steps a seed that trained to the end took (the most of any seed if none
-    did), since steps per episode vary.
+    steps: the step budget (`max_steps`) where the run had one, else the fewest steps a seed
+    that trained to the end took (the most of any seed if none did), since steps per episode
+    vary. A unit whose budget the run did not set (episodes or iterations of a run with a
+    step budget alone), and a step budget that the episode budget cut first, are read the
+    same way as steps without a budget: from what the seeds that trained to the end reached.
     """
     summary = run.summary
-    if unit == "episodes":
-        return float(summary["max_episodes"])
-    if unit == "iterations":
-        return float(summary["max_episodes"] // summary["episodes_per_iteration"])
+    max_episodes, max_steps = summary["max_episodes"], summary.get("max_steps", 0)
+    if unit == "episodes" and max_episodes and not max_steps:
+        return float(max_episodes)
+    if unit == "iterations" and max_episodes and not max_steps:
+        return float(max_episodes // summary["episodes_per_iteration"])
     per_seed = summary["per_seed"]
-    full = [p["train_steps"] for p in per_seed if p["status"] == "budget"]
-    return float(min(full) if full else max(p["train_steps"] for p in per_seed))
+    reached = [p[_FOLLOW_UP_KEY[unit]] for p in per_seed if p["status"] == "budget"]
+    if unit == "steps" and max_steps:
+        return float(min([max_steps, *reached]))
+    return float(min(reached) if reached else max(p[_FOLLOW_UP_KEY[unit]] for p in per_seed))
 
 
 def source_shares(run: RunResults) -> dict[str, float]:

@@ -28,7 +28,14 @@ class RunConfig:
     preset: str = option("paper", "named configuration of the algorithm")
     seed: int = option(0, "first seed; seeds are seed..seed+num_seeds-1", low=0)
     num_seeds: int = option(10, "number of seeds trained at once", low=1)
-    max_episodes: int = option(1000, "training-episode budget per seed", low=1)
+    max_episodes: int = option(
+        1000, "training-episode budget per seed (0: none, with a step budget)", low=0
+    )
+    max_steps: int = option(
+        0,
+        "training-step budget per seed: a seed stops after the iteration that reaches it (0: none)",
+        low=0,
+    )
     eval_every: int = option(50, "training episodes between evaluations", low=1)
     eval_episodes: int = option(100, "episodes per evaluation", low=1)
     eval_greedy: bool = option(True, "evaluate the greedy (argmax) policy")
@@ -123,6 +130,20 @@ def check_seeds(run: RunConfig) -> None:
         )
 
 
+def step_bounds(algorithm: Any, horizon: int) -> tuple[int, int]:
+    """The fewest and the most env steps one iteration of `algorithm` can spend.
+
+    An algorithm whose iterations spend a constant number of steps (PPO: `num_envs x
+    num_steps`, however many episodes end in them) says so with `steps_per_iteration`;
+    otherwise every one of its `episodes_per_iteration` episodes takes 1 to `horizon` steps.
+    """
+    constant = int(getattr(algorithm, "steps_per_iteration", 0) or 0)
+    if constant > 0:
+        return constant, constant
+    episodes = algorithm.episodes_per_iteration
+    return episodes, episodes * horizon
+
+
 @dataclass(frozen=True)
 class Plan:
     """How one run is laid out: its budget in iterations and eval blocks, its devices and its
@@ -147,16 +168,47 @@ class Plan:
     @classmethod
     def make(cls, run: RunConfig, algorithm: Any, spec: EnvSpec) -> Plan:
         """The plan of `run` for a built `algorithm`; one-line errors for budgets, device
-        counts and seed groups that do not fit."""
+        counts and seed groups that do not fit.
+
+        The compiled program needs a static number of iterations: the episode budget's
+        (`max_episodes // episodes_per_iteration`), or, with a step budget, at most the
+        iterations its fewest possible steps per iteration (`step_bounds`) take to reach it,
+        whichever is smaller. Blocks past a seed's end are skipped, so a loose bound costs
+        little. With a step budget, `chunk_blocks` 0 plans about 20 chunks between the fewest
+        and the most blocks the budget can take (their geometric mean).
+        """
         per_iteration = algorithm.episodes_per_iteration
-        if run.max_episodes < per_iteration:
+        fewest_steps, most_steps = step_bounds(algorithm, spec.horizon)
+        bounds = []
+        if run.max_episodes:
+            if run.max_episodes < per_iteration:
+                raise EvoacError(
+                    f"max_episodes={run.max_episodes} is below one iteration of {run.algo} "
+                    f"({per_iteration} episodes); use at least {per_iteration}"
+                )
+            bounds.append(run.max_episodes // per_iteration)
+        if run.max_steps:
+            if run.max_steps < fewest_steps:
+                raise EvoacError(
+                    f"--max-steps {run.max_steps} (max_steps) is below one iteration of "
+                    f"{run.algo} (at least {fewest_steps} steps); use at least {fewest_steps}, "
+                    "or 0 for no step budget"
+                )
+            bounds.append(math.ceil(run.max_steps / fewest_steps))
+        if not bounds:
             raise EvoacError(
-                f"max_episodes={run.max_episodes} is below one iteration of {run.algo} "
-                f"({per_iteration} episodes); use at least {per_iteration}"
+                "no training budget: max_episodes=0 and max_steps=0; give --max-episodes "
+                "(>= 1) or --max-steps (>= 1)"
             )
-        total_iterations = run.max_episodes // per_iteration
+        total_iterations = min(bounds)
         iterations_per_block = max(1, math.ceil(run.eval_every / per_iteration))
         total_blocks = math.ceil(total_iterations / iterations_per_block)
+        likely_blocks = total_blocks
+        if run.max_steps:
+            fewest_blocks = math.ceil(
+                min(total_iterations, math.ceil(run.max_steps / most_steps)) / iterations_per_block
+            )
+            likely_blocks = math.sqrt(fewest_blocks * total_blocks)
         num_devices = split_devices(run.num_seeds, run.devices)
         local_seeds = run.num_seeds // num_devices
         return cls(
@@ -168,7 +220,7 @@ class Plan:
             total_iterations=total_iterations,
             iterations_per_block=iterations_per_block,
             total_blocks=total_blocks,
-            chunk_blocks=run.chunk_blocks or max(1, math.ceil(total_blocks / 20)),
+            chunk_blocks=run.chunk_blocks or max(1, math.ceil(likely_blocks / 20)),
             seeds=list(range(run.seed, run.seed + run.num_seeds)),
             num_devices=num_devices,
             mesh=Mesh(np.array(jax.devices()[:num_devices]), ("seeds",)),

@@ -100,13 +100,19 @@ class Program:
         )
 
     def _training(self, carry: SeedCarry) -> jax.Array:
+        """Whether a seed runs its next iteration: not stopped early, and within its budgets
+        (the iterations of the episode budget; the step budget not yet reached, so the
+        iteration that reaches it is its last and may pass it)."""
         stopped = carry.diverged | (carry.solved & carry.hit & self.run.early_stop)
-        return ~stopped & (carry.iteration < self.plan.total_iterations)
+        training = ~stopped & (carry.iteration < self.plan.total_iterations)
+        if self.run.max_steps:  # no step budget: the program of a run before step budgets
+            training = training & (carry.train_steps < self.run.max_steps)
+        return training
 
     def training_on_host(self, carries: SeedCarry) -> np.ndarray:
         """Which seeds still train, computed on the host from the few flags it needs (an
         eager `vmap` would compile a handful of small programs in every run)."""
-        flags = ("diverged", "solved", "hit", "iteration")
+        flags = ("diverged", "solved", "hit", "iteration", "train_steps")
         host = {flag: np.asarray(getattr(carries, flag)) for flag in flags}
         return self._training(carries.replace(**host))
 

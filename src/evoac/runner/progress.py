@@ -1,4 +1,5 @@
-"""Progress of runs on the terminal: one rich bar per run, over its training episodes."""
+"""Progress of runs on the terminal: one rich bar per run, over its training episodes (its
+training steps where it has a step budget)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ from evoac.runner.program import SeedCarry
 
 
 class RunProgress:
-    """A rich progress bar over training episodes (a no-op when disabled).
+    """A rich progress bar over training episodes, or steps with a step budget (a no-op when
+    disabled).
 
     `enabled` may be a running `rich.progress.Progress`, to which this run adds its own task
     (how `reproduce` shows one bar per algorithm under the bar of the whole experiment).
@@ -21,7 +23,9 @@ class RunProgress:
     def __init__(self, enabled: Any, trainer: Trainer):
         self.enabled = bool(enabled)
         self.shared = enabled if hasattr(enabled, "add_task") else None
-        self.total = trainer.run.max_episodes * trainer.run.num_seeds
+        self.in_steps = trainer.run.max_steps > 0
+        self.budget = trainer.run.max_steps if self.in_steps else trainer.run.max_episodes
+        self.total = self.budget * trainer.run.num_seeds
         self.label = f"{trainer.run.algo} {trainer.run.env_id}"
 
     def __enter__(self):
@@ -52,7 +56,9 @@ class RunProgress:
             + (f" · diverged {diverged}" if diverged else "")
         )
         # Seeds that stopped early count as done for the bar.
-        done = np.where(~trainer.training_on_host(carries), trainer.run.max_episodes, episodes)
+        spent = np.asarray(carries.train_steps) if self.in_steps else episodes
+        spent = np.minimum(spent, self.budget)  # the last iteration may pass a step budget
+        done = np.where(~trainer.training_on_host(carries), self.budget, spent)
         self.progress.update(self.task, completed=int(done.sum()), stats=stats)
 
     def __exit__(self, *exc):

@@ -67,6 +67,7 @@ def build_summary(
         "threshold": spec.threshold,
         "solve_score": spec.solve_score,
         "max_episodes": trainer.run.max_episodes,
+        "max_steps": trainer.run.max_steps,
         "episodes_per_iteration": trainer.episodes_per_iteration,
         "iterations_per_evaluation": trainer.iterations_per_block,
         "episode_sources": list(trainer.episode_sources),
