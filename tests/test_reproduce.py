@@ -79,9 +79,10 @@ def test_reproduce_writes_every_figure_the_comparisons_and_the_verdict(small_rep
         for kind in FIGURES_PER_RUN:
             png = figures / f"{algo}-paper-{variant}-{kind}.png"
             assert png.stat().st_size > 5000
-    for name in ("comparison", "first-hit-distribution", "survival-episodes"):
+    for name in ("comparison", "first-hit-distribution", "comparison-steps"):
         assert (figures / f"{name}.png").stat().st_size > 5000
-    assert (figures / "survival-iterations.png").stat().st_size > 5000
+    for unit in UNITS:
+        assert (figures / f"survival-{unit}.png").stat().st_size > 5000
     with open(out / "comparisons.csv", newline="") as handle:
         pairs = list(csv.DictReader(handle))
     # 28 pairs of runs, on first hit and on solved, in three units.

@@ -24,6 +24,31 @@ def test_times_are_censored_where_training_ended_in_each_unit(make_run):
     assert survival.times(run, "solved", "episodes").events[0] == 750
 
 
+def step_budgeted(run, max_steps, max_episodes=0):
+    """`run` as a run with a step budget writes it: each seed's steps at its end passed it."""
+    run.summary["max_steps"], run.summary["max_episodes"] = max_steps, max_episodes
+    for i, seed in enumerate(run.summary["per_seed"]):
+        seed["train_steps"] = max_steps + 7 * i
+        seed["train_episodes"] -= 2 * i
+        seed["iterations"] -= 2 * i
+    return run
+
+
+def test_a_step_budget_is_the_budget_in_steps_and_episodes_are_what_seeds_reached(make_run):
+    run = step_budgeted(make_run("a2c", 1, [2, None], [None, None], 40), max_steps=5000)
+    budgets = {unit: survival.budget(run, unit) for unit in survival.UNITS}
+    assert budgets == {"steps": 5000, "episodes": 38, "iterations": 38}
+    t = survival.times(run, "first_hit", "episodes")
+    assert t.censored_at == [40, 38] and t.events == [2, None]
+
+
+def test_an_episode_budget_that_ends_seeds_first_cuts_the_step_budget(make_run):
+    run = step_budgeted(make_run("a2c", 1, [None] * 2, [None] * 2, 40), 5000, max_episodes=40)
+    run.summary["per_seed"][0]["train_steps"] = 4000  # the episode budget came first
+    assert survival.budget(run, "steps") == 4000
+    assert survival.budget(run, "episodes") == 38  # the other seed: its step budget first
+
+
 def test_source_shares_count_the_seeds_that_hit(make_run):
     run = make_run("vanilla-ea2c", 51, [1, 1, 2, None], [None] * 4, 5)
     for seed, source in zip(

@@ -56,7 +56,11 @@ class Algorithm(Protocol):
     `source_return_max(s)` for each of `episode_sources` when there are several.
 
     What an iteration spends is what `TRAIN_EPISODES` and `TRAIN_STEPS` say: steps vary with
-    the episodes' lengths, and nothing here promises that episodes do not.
+    the episodes' lengths, and nothing here promises that episodes do not. An algorithm whose
+    iterations spend a constant number of env steps (PPO: `num_envs x num_steps`, however many
+    episodes end in them) may say so with an int `steps_per_iteration`; the runner then plans
+    step budgets (`RunConfig.max_steps`) with it (`runner.plan.step_bounds`), else with one
+    step per episode of `episodes_per_iteration`.
     """
 
     config: Any

@@ -212,9 +212,10 @@ def _resume(ctx: typer.Context, run_dir: Path, quiet: bool) -> None:
     if status.next_block is None:
         print(f"resuming {run_dir}: no checkpoint yet, so training starts from the beginning")
     else:
+        most = "at most " if status.run.max_steps else ""  # a step budget: a bound
         print(
             f"resuming {run_dir} from its checkpoint "
-            f"(evaluation block {status.next_block} of {status.total_blocks})"
+            f"(evaluation block {status.next_block} of {most}{status.total_blocks})"
         )
     recorded = status.record.get("versions", {})
     now = versions()

@@ -15,12 +15,15 @@ Structure of the compiled chunk (compiled once per run, reused for every chunk):
 A block holds `ceil(eval_every / episodes_per_iteration)` iterations, so evaluation happens
 every `eval_every` training episodes or at the next iteration boundary after it. Iteration
 `i` of a seed uses the key `fold_in(train_key, i)`, so results do not depend on the chunk size
-or on the other seeds in the batch. A seed stops training (and spending episodes) once it is
-solved (with `early_stop`), or if it diverges; the run ends when no seed is still training.
+or on the other seeds in the batch. A seed stops training (and spending episodes) at its
+budget (the iterations of `max_episodes`; with `max_steps`, after the iteration that brings
+its training steps to the step budget), once it is solved (with `early_stop`), or if it
+diverges; the run ends when no seed is still training.
 
 Modules, one job each (the names below are re-exported here):
 
-    plan      `RunConfig`; the `Plan` of a run: budgets in iterations and blocks, devices
+    plan      `RunConfig`; the `Plan` of a run: budgets in iterations and blocks (episode and
+              step budgets, `step_bounds`), devices
               (`split_devices`), seed groups (`seed_group_size`)
     program   `SeedCarry` and the `Program`: iteration, block, evaluation, chunk (pure, traced)
     compile   `Trainer` (a `Program` built for a run, compiled once per process), the compile
@@ -50,6 +53,7 @@ from evoac.runner.plan import (
     check_seeds,
     seed_group_size,
     split_devices,
+    step_bounds,
 )
 from evoac.runner.program import Program, SeedCarry
 from evoac.runner.progress import RunProgress, make_progress
@@ -120,6 +124,7 @@ __all__ = [
     "save_results",
     "seed_group_size",
     "split_devices",
+    "step_bounds",
     "to_host",
     "train",
     "versions",
