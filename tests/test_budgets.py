@@ -170,3 +170,15 @@ def test_train_with_max_steps_alone_writes_it_in_the_summary(tmp_path, capsys):
     assert summary["max_episodes"] == config["max_episodes"] == 0  # no default episode budget
     for seed in summary["per_seed"]:
         assert seed["status"] == "solved" or seed["train_steps"] >= 5000
+
+
+def test_a_run_directory_from_before_step_budgets_still_resumes(tmp_path):
+    run = RunConfig(algo="a2c", max_episodes=40, **{**SMALL, "eval_every": 10})
+    out = tmp_path / "run"
+    ref = train(run, out=out, progress=False)
+    config = json.loads((out / "config.json").read_text())
+    del config["run"]["max_steps"]  # as written before step budgets
+    (out / "config.json").write_text(json.dumps(config))
+    (out / "summary.json").unlink()  # unfinished: it continues from its checkpoint
+    again = train(run, out=out, progress=False, resume=True)
+    assert again["per_seed"] == ref["per_seed"]

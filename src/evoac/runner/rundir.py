@@ -98,10 +98,14 @@ def config_record(run: RunConfig, algo_config: Any) -> dict:
 
 
 def config_digest(record: dict) -> str:
-    """A fingerprint of a run's settings (not of the package versions)."""
-    canonical = json.dumps(
-        {"run": record.get("run"), "algo_config": record.get("algo_config")}, sort_keys=True
-    )
+    """A fingerprint of a run's settings (not of the package versions).
+
+    No step budget (`max_steps` 0) fingerprints as a config.json written before step budgets
+    (no `max_steps`), so that those runs still resume."""
+    run = record.get("run")
+    if isinstance(run, dict) and not run.get("max_steps"):
+        run = {k: v for k, v in run.items() if k != "max_steps"}
+    canonical = json.dumps({"run": run, "algo_config": record.get("algo_config")}, sort_keys=True)
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
