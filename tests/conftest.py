@@ -26,6 +26,12 @@ def cartpole():
     return make_env("CartPole-v0")
 
 
+@pytest.fixture(scope="session")
+def pendulum():
+    """`(env, env_params, spec)` of Pendulum-v1, the continuous-action task."""
+    return make_env("Pendulum-v1")
+
+
 @pytest.fixture
 def key():
     return jax.random.PRNGKey(0)

@@ -21,6 +21,7 @@ from evoac.algorithm import (
     Strategy,
     source_return_max,
 )
+from evoac.envs import env_dims
 from evoac.es import make_strategy, strategy_names
 from evoac.registry import ALGORITHMS, build_config, get_entry
 
@@ -35,9 +36,13 @@ def test_metric_names_are_the_ones_the_runner_reads():
     assert source_return_max("es_candidate") == "train/return_max/es_candidate"
 
 
+@pytest.mark.parametrize("env_id", ["CartPole-v0", "Pendulum-v1"])
 @pytest.mark.parametrize("name", list(ALGORITHMS))
-def test_every_algorithm_satisfies_the_contract(name, cartpole):
-    env, env_params, spec = cartpole
+def test_every_algorithm_satisfies_the_contract(name, env_id, request):
+    env, env_params, spec = request.getfixturevalue(
+        {"CartPole-v0": "cartpole", "Pendulum-v1": "pendulum"}[env_id]
+    )
+    obs_dim, action_size = env_dims(env, env_params)
     entry = get_entry(name)
     fields = {f.name for f in dataclasses.fields(entry.config_cls)}
     config = build_config(name, overrides={k: v for k, v in SMALL.items() if k in fields})
@@ -71,16 +76,20 @@ def test_every_algorithm_satisfies_the_contract(name, cartpole):
         np.testing.assert_array_equal(best, host[TRAIN_RETURN_MAX])
 
     # The policy: the actor's variables, per seed, acting through the distribution.
-    template = networks.param_template(algo.actor, 4)
+    template = networks.param_template(algo.actor, obs_dim)
     assert jax.tree.structure(params) == jax.tree.structure(template)
     for leaf, shape in zip(jax.tree.leaves(params), jax.tree.leaves(template), strict=True):
         assert leaf.shape == (2, *shape.shape)
-    obs = jax.random.normal(jax.random.PRNGKey(1), (16, 4))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (16, obs_dim))
     actions = jax.vmap(
         lambda p: algo.distribution.act(algo.actor, p, obs, jax.random.PRNGKey(2), True)
     )(params)
-    assert actions.shape == (2, 16) and jnp.isin(actions, jnp.arange(2)).all()
-    assert algo.actor.out_dim == algo.distribution.out_dim == 2
+    assert algo.actor.out_dim == algo.distribution.out_dim == action_size
+    if spec.action_space == "discrete":
+        assert actions.shape == (2, 16) and jnp.isin(actions, jnp.arange(2)).all()
+    else:  # the mean actions, unclipped (the env clips), as floats
+        assert actions.shape == (2, 16, action_size) and actions.dtype == jnp.float32
+        assert bool(jnp.isfinite(actions).all())
 
 
 def test_a2c_is_a_learner(cartpole):

@@ -1,12 +1,15 @@
-"""Action distributions: the categorical's fast two-action paths equal the plain softmax."""
+"""Action distributions: the categorical's fast two-action paths equal the plain softmax; the
+diagonal Gaussian's densities, entropies, gradients and actions."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.stats
 
 from evoac import distributions, networks
-from evoac.distributions import Categorical, two_action_log_prob_and_entropy
+from evoac.a2c import A2C, A2CConfig
+from evoac.distributions import Categorical, DiagonalGaussian, two_action_log_prob_and_entropy
 from evoac.envs import EvoacError, make_env
 
 
@@ -122,8 +125,114 @@ def test_distribution_of_an_env_and_unsupported_spaces():
     assert dist == Categorical(2) and dist.out_dim == 2
     assert isinstance(dist, distributions.Distribution)
 
-    class Box:
+    class Strange:
         shape = (1,)
 
-    with pytest.raises(EvoacError, match="only discrete actions"):
-        distributions.for_action_space(Box())
+    with pytest.raises(EvoacError, match="only discrete and box actions"):
+        distributions.for_action_space(Strange())
+    env, env_params, _ = make_env("Pendulum-v1")
+    dist = distributions.for_env(env, env_params)
+    assert dist == DiagonalGaussian((-2.0,), (2.0,), 0.0) and dist.out_dim == 1
+    assert isinstance(dist, distributions.Distribution)
+
+
+def test_a_discrete_env_refuses_a_continuous_only_setting_in_one_line():
+    env, env_params, _ = make_env("CartPole-v0")
+    assert distributions.for_env(env, env_params, A2CConfig()) == Categorical(2)
+    with pytest.raises(EvoacError, match=r"^log_std_init=-0.5 applies only to continuous") as err:
+        A2C(A2CConfig(log_std_init=-0.5), env, env_params, 200)
+    assert "\n" not in str(err.value)
+    env, env_params, _ = make_env("Pendulum-v1")
+    assert A2C(A2CConfig(log_std_init=-0.5), env, env_params, 200).distribution.log_std_init == -0.5
+
+
+GAUSSIAN = DiagonalGaussian((-2.0, -1.0, 0.0), (2.0, 1.0, 3.0), -0.5)
+
+
+def gaussian_outputs(key, shape=(5, 7)):
+    mean_key, std_key = jax.random.split(key)
+    mean = 2.0 * jax.random.normal(mean_key, (*shape, 3))
+    log_std = jax.random.uniform(std_key, (3,), minval=-2.0, maxval=1.0)
+    return networks.with_log_std(mean, log_std)
+
+
+def test_gaussian_log_prob_and_entropy_equal_scipy_normals():
+    outputs = gaussian_outputs(jax.random.PRNGKey(0))
+    mean, log_std = GAUSSIAN.split(outputs)
+    actions = mean + 3.0 * jax.random.normal(jax.random.PRNGKey(1), mean.shape)
+    expected = jax.scipy.stats.norm.logpdf(actions, mean, jnp.exp(log_std)).sum(-1)
+    log_prob, entropy = GAUSSIAN.log_prob_and_entropy(outputs, actions)
+    np.testing.assert_allclose(log_prob, expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(GAUSSIAN.log_prob(outputs, actions), log_prob)
+    std = np.exp(np.asarray(log_std, np.float64))
+    np.testing.assert_allclose(entropy, scipy.stats.norm(0.0, std).entropy().sum(-1), rtol=1e-5)
+    np.testing.assert_allclose(GAUSSIAN.entropy(outputs), entropy)
+    assert entropy.shape == log_prob.shape == (5, 7)
+
+
+def test_gaussian_samples_have_its_mean_and_std_and_its_mode_is_the_mean():
+    outputs = gaussian_outputs(jax.random.PRNGKey(2), shape=())
+    mean, log_std = GAUSSIAN.split(outputs)
+    keys = jax.random.split(jax.random.PRNGKey(3), 20_000)
+    samples = jax.vmap(lambda k: GAUSSIAN.sample(k, outputs))(keys)
+    std = np.exp(np.asarray(log_std))
+    assert (np.abs(samples.mean(0) - mean) < 4 * std / np.sqrt(20_000)).all()
+    np.testing.assert_allclose(samples.std(0), std, rtol=0.03)
+    np.testing.assert_array_equal(GAUSSIAN.mode(outputs), mean)
+    np.testing.assert_array_equal(GAUSSIAN.action(outputs, keys[0], True), mean)
+    assert (samples > np.asarray(GAUSSIAN.high)).any()  # unclipped: the env clips
+
+
+@pytest.mark.parametrize("obs_norm", [False, True])
+def test_gaussian_actor_batch_scores_and_gradients_equal_autodiff_of_apply(obs_norm):
+    """The log-std is a trained parameter: the hand-written backward of `batch_apply` gives
+    its gradient (and the layers') as autodiff through flax's `apply` does."""
+    actor = networks.make_actor((16,), 3, obs_norm=obs_norm, log_std_init=-0.5)
+    variables = networks.init_params(actor, jax.random.PRNGKey(0), 4)
+    np.testing.assert_array_equal(variables["params"]["log_std"], -0.5)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (6, 9, 4))
+    actions = jax.random.normal(jax.random.PRNGKey(2), (6, 9, 3))
+    fast = GAUSSIAN.log_prob_and_entropy_fn(actor)
+
+    def plain(v, o, a):
+        return GAUSSIAN.log_prob_and_entropy(actor.apply(v, o), a)
+
+    for got, want in zip(
+        fast(variables, obs, actions), plain(variables, obs, actions), strict=True
+    ):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+    def loss(fn):
+        return lambda v: sum(x.mean() for x in fn(v, obs, actions))
+
+    got, want = jax.grad(loss(fast))(variables), jax.grad(loss(plain))(variables)
+    assert np.abs(np.asarray(want["params"]["log_std"])).min() > 0
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        networks.forward(actor, variables, obs), actor.apply(variables, obs), rtol=1e-5, atol=1e-5
+    )
+
+
+def test_gaussian_acts_with_the_mean_or_a_draw_and_numpy_actions_are_clipped_floats():
+    actor = networks.make_actor((16,), 3, log_std_init=0.0)
+    variables = networks.init_params(actor, jax.random.PRNGKey(0), 4)
+    obs = 5.0 * jax.random.normal(jax.random.PRNGKey(1), (50, 4))
+    outputs = actor.apply(variables, obs)
+    key = jax.random.PRNGKey(2)
+    for apply in (networks.apply, networks.forward):
+        greedy = GAUSSIAN.act(actor, variables, obs, key, True, apply)
+        np.testing.assert_allclose(greedy, outputs[:, :3], rtol=1e-5, atol=1e-5)
+    drawn = GAUSSIAN.act(actor, variables, obs, key, False)
+    np.testing.assert_array_equal(drawn, GAUSSIAN.sample(key, outputs))
+    host = np.asarray(outputs)
+    for rng in (None, np.random.default_rng(0)):
+        action = GAUSSIAN.numpy_action(host, rng)
+        assert action.dtype == np.float32 and action.shape == (50, 3)
+        assert (action >= GAUSSIAN.low).all() and (action <= GAUSSIAN.high).all()
+    np.testing.assert_array_equal(
+        GAUSSIAN.numpy_action(host), np.clip(host[:, :3], GAUSSIAN.low, GAUSSIAN.high)
+    )
+    one = GAUSSIAN.numpy_action(host[0], np.random.default_rng(1))
+    np.testing.assert_array_equal(one, GAUSSIAN.numpy_action(host[0], np.random.default_rng(1)))
+    assert one.shape == (3,)

@@ -17,10 +17,13 @@ from evoac import envs
 from evoac.envs import (
     ENV_SPECS,
     QUEUE_BLOCK,
+    ClipActions,
     EnvSpec,
     EvoacError,
     _any_lane,
     _write_row,
+    action_bounds,
+    env_dims,
     episode_returns,
     get_env_spec,
     gymnasium_twins,
@@ -68,6 +71,30 @@ def test_env_specs_and_horizon_applied(env_id, horizon, threshold, solve_score, 
     assert made.max_steps_in_episode == horizon
 
 
+@pytest.mark.parametrize(
+    ("env_id", "horizon", "threshold", "solve_score", "bound"),
+    [("Pendulum-v1", 200, -200, -200, 2.0), ("MountainCarContinuous-v0", 999, 90, 90, 1.0)],
+)
+def test_continuous_env_specs_their_dims_and_bounds(env_id, horizon, threshold, solve_score, bound):
+    env, params, spec = make_env(env_id)
+    assert (spec.horizon, spec.threshold, spec.solve_score) == (horizon, threshold, solve_score)
+    assert params.max_steps_in_episode == horizon and spec.gymnasium_id == env_id
+    assert spec.action_space == "continuous" and spec.action_dims == 1
+    assert env_dims(env, params)[1] == 1
+    assert action_bounds(env, params) == ((-bound,), (bound,))
+    assert isinstance(env, ClipActions)
+
+
+def test_a_continuous_env_sees_its_actions_clipped_to_the_bounds():
+    # MountainCarContinuous charges its energy cost on the action it is given: clipped here.
+    env, params, _ = make_env("MountainCarContinuous-v0")
+    _, state = env.reset_env(jax.random.PRNGKey(0), params)
+    step = jax.jit(lambda a: env.step_env(jax.random.PRNGKey(0), state, a, params))
+    np.testing.assert_array_equal(step(jnp.array([5.0]))[0], step(jnp.array([1.0]))[0])
+    assert float(step(jnp.array([5.0]))[2]) == pytest.approx(-0.1)
+    assert float(env.unwrapped.step_env(jax.random.PRNGKey(0), state, 5.0, params)[2]) < -2
+
+
 def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_lists(
     monkeypatch,
 ):
@@ -104,7 +131,8 @@ def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_list
     ("change", "message"),
     [
         ({"num_actions": None}, "needs num_actions"),
-        ({"action_space": "continuous"}, "action space 'continuous'"),
+        ({"action_space": "continuous"}, "continuous action space needs action_dims"),
+        ({"action_space": "box"}, "action space 'box' is not one of discrete, continuous"),
         ({"gymnax_id": None}, "gymnax_id or a factory"),
     ],
 )
@@ -455,7 +483,29 @@ GYMNASIUM_STATE_FIELDS = {
     "CartPole-v1": ("x", "x_dot", "theta", "theta_dot"),
     "MountainCar-v0": ("position", "velocity"),
     "Acrobot-v1": ("joint_angle1", "joint_angle2", "velocity_1", "velocity_2"),
+    "Pendulum-v1": ("theta", "theta_dot"),
+    "MountainCarContinuous-v0": ("position", "velocity"),
 }
+
+
+def random_actions(spec, twin, rng):
+    """`draw() -> (jax action, gymnasium action)`: uniform over the twin's action space."""
+    if spec.action_space == "discrete":
+        assert twin.action_space.n == spec.num_actions
+
+        def draw():
+            action = int(rng.integers(spec.num_actions))
+            return action, action
+
+        return draw
+    space = twin.action_space
+    assert space.shape == (spec.action_dims,)
+
+    def draw():
+        action = rng.uniform(space.low, space.high).astype(np.float32)
+        return jnp.asarray(action), action
+
+    return draw
 
 
 @pytest.mark.parametrize("spec", gymnasium_twins(), ids=lambda spec: spec.id)
@@ -465,7 +515,7 @@ def test_reset_and_step_match_the_gymnasium_twin_from_the_same_state(spec):
         warnings.simplefilter("ignore")  # CartPole-v0 is "out of date" there
         twin = gymnasium.make(spec.gymnasium_id)
     assert twin.spec.max_episode_steps == spec.horizon
-    assert twin.action_space.n == spec.num_actions
+    draw = random_actions(spec, twin, np.random.default_rng(0))
     assert twin.observation_space.shape == env.observation_space(params).shape
     fields = GYMNASIUM_STATE_FIELDS[spec.gymnax_id]
     _, template = env.reset_env(jax.random.PRNGKey(0), params)
@@ -477,18 +527,21 @@ def test_reset_and_step_match_the_gymnasium_twin_from_the_same_state(spec):
         return env.get_obs(state, params), obs, reward, terminated
 
     gym = twin.unwrapped
-    rng = np.random.default_rng(0)
     steps = 0
     for seed in range(4):
         g_obs, _ = gym.reset(seed=seed)
         for _ in range(60):
-            action = int(rng.integers(spec.num_actions))
-            values = jnp.asarray(np.asarray(gym.state, np.float64), jnp.float32)
+            action, g_action = draw()
+            values = jnp.asarray(np.asarray(gym.state, np.float64).ravel(), jnp.float32)
             start_obs, obs, reward, terminated = observe_and_step(values, action)
             np.testing.assert_allclose(start_obs, g_obs, rtol=1e-5, atol=1e-6)
-            g_obs, g_reward, g_terminated, _, _ = gym.step(action)
+            g_obs, g_reward, g_terminated, _, _ = gym.step(g_action)
             np.testing.assert_allclose(obs, g_obs, rtol=1e-4, atol=1e-5)
-            assert float(reward) == g_reward and bool(terminated) == g_terminated
+            if spec.action_space == "discrete":
+                assert float(reward) == g_reward
+            else:  # float32 here, float64 there
+                assert float(reward) == pytest.approx(g_reward, rel=1e-5, abs=1e-5)
+            assert bool(terminated) == g_terminated
             steps += 1
             if g_terminated:
                 break

@@ -34,12 +34,13 @@ from evoac.algorithm import (
     TRAIN_STEPS,
 )
 from evoac.config import option
+from evoac.distributions import ActionSettings
 from evoac.envs import Trajectory, env_dims, rollout
 from evoac.exploration import ObsNormSettings
 
 
 @dataclass(frozen=True)
-class A2CConfig(ObsNormSettings):
+class A2CConfig(ActionSettings, ObsNormSettings):
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     critic_hidden: tuple[int, ...] = option((10,), "critic hidden layer sizes (paper: 10)", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
@@ -97,10 +98,14 @@ class A2C:
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, self.num_actions = env_dims(env, env_params)
-        self.distribution = distributions.for_env(env, env_params)
+        self.distribution = distributions.for_env(env, env_params, config)
         norm = (config.obs_norm, config.obs_norm_clip)
         self.actor = networks.make_actor(
-            config.actor_hidden, self.distribution.out_dim, config.activation, *norm
+            config.actor_hidden,
+            self.distribution.out_dim,
+            config.activation,
+            *norm,
+            **self.distribution.actor_options,
         )
         self.critic = networks.make_critic(config.critic_hidden, config.activation, *norm)
         # The update's forward passes (a gradient through flax's `apply` is slower).
@@ -161,7 +166,7 @@ class A2C:
         self, actor_params: Any, obs: jax.Array, actions: jax.Array
     ) -> tuple[jax.Array, jax.Array]:
         """`log pi(a|s)` of the actions taken, and the policy's entropy, at every step
-        (through the distribution's fast path: `Categorical.log_prob_and_entropy_fn`)."""
+        (through the distribution's fast path: `log_prob_and_entropy_fn`)."""
         return self.actor_scores(actor_params, obs, actions)
 
     def losses(self, actor_params: Any, critic_params: Any, batch: Trajectory) -> tuple:

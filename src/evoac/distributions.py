@@ -9,8 +9,9 @@ entropies goes through the distribution, on three levels:
   (a learner's batch of steps), which may rewrite the network's last layer to go faster;
 - on the host: `numpy_action`, for `evoac.Policy` outside JAX.
 
-`Categorical` (discrete actions, one logit each) is the only one so far; a diagonal Gaussian
-for continuous actions would be a second class here with the same methods.
+`Categorical` (discrete actions, one logit each) and `DiagonalGaussian` (a box of continuous
+actions: a mean per dimension from the network, a state-independent log-std beside it) have
+the same methods; `for_env` picks the one of an env's action space.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from evoac import networks
-from evoac.envs import EvoacError
+from evoac.config import option
+from evoac.envs import EvoacError, box_bounds, is_continuous
 
 Apply = Callable[[Any, Any, jax.Array], jax.Array]
 """`apply(net, variables, obs) -> outputs`: `networks.apply`, `networks.forward`, ..."""
@@ -51,6 +53,9 @@ class Distribution(Protocol):
     def log_prob_and_entropy_fn(self, net: Any, batch_apply: Callable[[Any], Apply]) -> Any: ...
 
     def numpy_action(self, outputs: np.ndarray, rng: np.random.Generator | None) -> Any: ...
+
+    @property
+    def actor_options(self) -> dict[str, Any]: ...
 
 
 @jax.custom_jvp
@@ -115,6 +120,11 @@ class Categorical:
     @property
     def out_dim(self) -> int:
         return self.num_actions
+
+    @property
+    def actor_options(self) -> dict[str, Any]:
+        """What `networks.make_actor` needs beyond `out_dim`: nothing for logits."""
+        return {}
 
     @property
     def folds(self) -> bool:
@@ -200,12 +210,139 @@ class Categorical:
         return int(actions) if actions.ndim == 0 else actions.astype(np.int64)
 
 
-def for_action_space(space: Any) -> Categorical:
-    """The distribution of an env's action space (a gymnax space)."""
+LOG_STD_INIT = 0.0
+"""Default initial log-std of a Gaussian policy: std 1, as Stable-Baselines3 and CleanRL start."""
+
+
+@dataclass(frozen=True)
+class ActionSettings:
+    """Config fields that apply to one action type only (checked by `for_env`)."""
+
+    log_std_init: float = option(
+        LOG_STD_INIT,
+        "continuous actions: initial log-std of the Gaussian policy (state-independent, "
+        "trained with the actor)",
+    )
+
+
+CONTINUOUS_ONLY = ("log_std_init",)
+"""`ActionSettings` fields that discrete action spaces refuse away from their defaults."""
+
+
+@dataclass(frozen=True)
+class DiagonalGaussian:
+    """A box of continuous actions: independent normals, one per dimension.
+
+    The actor's linear layer gives the means (`out_dim` = the action dims) and its
+    `"log_std"` parameter (`networks.MLP` with `log_std_init`) the state-independent log-std;
+    the network's outputs are `[..., 2 * dims]`, means then log-std. Samples are unbounded:
+    log-probabilities are those of the unclipped sample (the PPO / Stable-Baselines3
+    convention), and the env sees the action clipped to `[low, high]` (`envs.ClipActions`;
+    `numpy_action` clips for a host env). The greedy action is the mean.
+    """
+
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    log_std_init: float = LOG_STD_INIT
+
+    @property
+    def out_dim(self) -> int:
+        return len(self.low)
+
+    @property
+    def actor_options(self) -> dict[str, Any]:
+        return {"log_std_init": self.log_std_init}
+
+    def split(self, outputs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """`(mean, log_std)` of outputs `[..., 2 * dims]`."""
+        return outputs[..., : self.out_dim], outputs[..., self.out_dim :]
+
+    def sample(self, key: jax.Array, outputs: jax.Array) -> jax.Array:
+        mean, log_std = self.split(outputs)
+        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+
+    def mode(self, outputs: jax.Array) -> jax.Array:
+        """The mean action."""
+        return self.split(outputs)[0]
+
+    def action(self, outputs: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
+        return self.mode(outputs) if greedy else self.sample(key, outputs)
+
+    def log_prob(self, outputs: jax.Array, actions: jax.Array) -> jax.Array:
+        """`log pi(a|s)`: the sum over the action dims of each normal's log-density."""
+        mean, log_std = self.split(outputs)
+        z = (actions - mean) * jnp.exp(-log_std)
+        return (-0.5 * z * z - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+
+    def entropy(self, outputs: jax.Array) -> jax.Array:
+        log_std = self.split(outputs)[1]
+        return (log_std + 0.5 * (1.0 + np.log(2 * np.pi))).sum(-1)
+
+    def log_prob_and_entropy(
+        self, outputs: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        return self.log_prob(outputs, actions), self.entropy(outputs)
+
+    def act(
+        self,
+        net: Any,
+        variables: Any,
+        obs: jax.Array,
+        key: jax.Array,
+        greedy: bool,
+        apply: Apply = networks.apply,
+    ) -> jax.Array:
+        """The (unclipped) action of `net` with `variables` at `obs`: the mean if `greedy`."""
+        return self.action(apply(net, variables, obs), key, greedy)
+
+    def log_prob_and_entropy_fn(
+        self, net: Any, batch_apply: Callable[[Any], Apply] = networks.batch_apply
+    ) -> Callable[[Any, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]:
+        """`fn(variables, obs, actions) -> (log_prob, entropy)` at every step of a batch."""
+        forward = batch_apply(net)
+        return lambda variables, obs, actions: self.log_prob_and_entropy(
+            forward(variables, obs), actions
+        )
+
+    def clip_numpy(self, actions: np.ndarray) -> np.ndarray:
+        return np.clip(actions, self.low, self.high).astype(np.float32)
+
+    def probabilities_numpy(self, outputs: np.ndarray) -> np.ndarray:
+        raise EvoacError("a Gaussian policy has densities, not action probabilities")
+
+    def numpy_action(
+        self, outputs: np.ndarray, rng: np.random.Generator | None = None
+    ) -> np.ndarray:
+        """The mean action, or with `rng` a draw, clipped to the bounds: a float32 array
+        `[dims]` (`[n, dims]` for a batch)."""
+        mean, log_std = self.split(np.asarray(outputs, np.float64))
+        if rng is not None:
+            mean = mean + np.exp(log_std) * rng.standard_normal(mean.shape)
+        return self.clip_numpy(mean)
+
+
+def for_action_space(space: Any, settings: Any = None) -> Categorical | DiagonalGaussian:
+    """The distribution of an env's action space (a gymnax space).
+
+    `settings` (an algorithm config with `ActionSettings`) sets a Gaussian's `log_std_init`;
+    a discrete space refuses such a field set away from its default (one-line `EvoacError`).
+    """
+    if is_continuous(space):
+        low, high = box_bounds(space)
+        return DiagonalGaussian(low, high, getattr(settings, "log_std_init", LOG_STD_INIT))
     if hasattr(space, "n"):
+        for name in CONTINUOUS_ONLY:
+            default = ActionSettings.__dataclass_fields__[name].default
+            value = getattr(settings, name, default)
+            if value != default:
+                raise EvoacError(
+                    f"{name}={value} applies only to continuous action spaces; this env's "
+                    f"actions are discrete (leave {name} at its default {default})"
+                )
         return Categorical(int(space.n))
-    raise EvoacError(f"action space {space!r} is not supported: only discrete actions so far")
+    raise EvoacError(f"action space {space!r} is not supported: only discrete and box actions")
 
 
-def for_env(env: Any, env_params: Any) -> Categorical:
-    return for_action_space(env.action_space(env_params))
+def for_env(env: Any, env_params: Any, settings: Any = None) -> Categorical | DiagonalGaussian:
+    """`for_action_space` of `env`'s action space."""
+    return for_action_space(env.action_space(env_params), settings)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import functools
 import importlib
 import importlib.util
+import math
 import sys
 import types
 from collections.abc import Callable
@@ -54,6 +55,7 @@ _import_lazily("seaborn")
 import gymnax  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 from jax import custom_batching  # noqa: E402
 
 
@@ -61,8 +63,9 @@ class EvoacError(ValueError):
     """Bad user input; the CLI prints its message on one line and exits 2."""
 
 
-ACTION_SPACES = ("discrete",)
-"""Action spaces an `EnvSpec` may declare; "continuous" joins when a Gaussian policy does."""
+ACTION_SPACES = ("discrete", "continuous")
+"""Action spaces an `EnvSpec` may declare: discrete (a categorical policy) or continuous (a
+box of `action_dims` reals, a diagonal Gaussian policy; see `evoac.distributions`)."""
 
 EnvFactory = Callable[[], tuple[Any, Any]]
 """`factory() -> (env, env_params)`: a gymnax-interface env and its default parameters."""
@@ -90,6 +93,8 @@ class EnvSpec:
     """One of `ACTION_SPACES`."""
     num_actions: int | None = None
     """Number of actions of a discrete action space (required there)."""
+    action_dims: int | None = None
+    """Size of a continuous action space's box (required there; its bounds are the env's)."""
     gymnasium_id: str | None = None
     """The id to `gymnasium.make` for the same environment with the same horizon, or None
     where no Gymnasium twin exists (no host evaluation, no parity test)."""
@@ -104,13 +109,52 @@ class EnvSpec:
             )
         if self.action_space == "discrete" and not (self.num_actions or 0) > 0:
             raise EvoacError(f"environment {self.id!r}: a discrete action space needs num_actions")
+        if self.action_space == "continuous" and not (self.action_dims or 0) > 0:
+            raise EvoacError(
+                f"environment {self.id!r}: a continuous action space needs action_dims"
+            )
         if self.factory is None and self.gymnax_id is None:
             raise EvoacError(f"environment {self.id!r}: give a gymnax_id or a factory")
 
     def make(self) -> tuple[Any, Any]:
-        """Return `(env, env_params)` with this spec's horizon applied."""
+        """Return `(env, env_params)` with this spec's horizon applied; a continuous env is
+        wrapped so that its actions are clipped to the box (`ClipActions`)."""
         env, params = self.factory() if self.factory is not None else gymnax.make(self.gymnax_id)
+        if self.action_space == "continuous":
+            env = ClipActions(env)
         return env, params.replace(max_steps_in_episode=self.horizon)
+
+
+class ClipActions:
+    """A gymnax env whose `step_env` / `step` first clip the action to the action box.
+
+    A Gaussian policy's actions are unbounded; the env sees them clipped, while the learner
+    keeps (and scores) the unclipped sample. Some envs clip themselves (Pendulum) but not
+    everywhere (MountainCarContinuous charges its energy cost on the unclipped action, as
+    Gymnasium's does), so the clip is made here, once, for every path that steps an env.
+    Everything else is the wrapped env's.
+    """
+
+    def __init__(self, env: Any):
+        self._env = env
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+    @property
+    def unwrapped(self) -> Any:
+        return self._env
+
+    def _clip(self, action: jax.Array, params: Any) -> jax.Array:
+        space = self._env.action_space(params)  # its bounds may be traced env parameters
+        return jnp.clip(action, space.low, space.high)
+
+    def step_env(self, key: jax.Array, state: Any, action: jax.Array, params: Any) -> tuple:
+        return self._env.step_env(key, state, self._clip(action, params), params)
+
+    def step(self, key: jax.Array, state: Any, action: jax.Array, params: Any = None) -> tuple:
+        params = self._env.default_params if params is None else params
+        return self._env.step(key, state, self._clip(action, params), params)
 
 
 ENV_SPECS: dict[str, EnvSpec] = {
@@ -157,6 +201,29 @@ ENV_SPECS: dict[str, EnvSpec] = {
             num_actions=3,
             gymnasium_id="Acrobot-v1",
         ),
+        EnvSpec(
+            "Pendulum-v1",
+            "Pendulum-v1",
+            200,
+            -200.0,
+            -200.0,
+            "Pendulum swing-up, continuous torque (solve score -200 by evoac's convention, "
+            "no official one)",
+            action_space="continuous",
+            action_dims=1,
+            gymnasium_id="Pendulum-v1",
+        ),
+        EnvSpec(
+            "MountainCarContinuous-v0",
+            "MountainCarContinuous-v0",
+            999,
+            90.0,
+            90.0,
+            "MountainCar with a continuous force, energy cost (Gymnasium's solve score 90)",
+            action_space="continuous",
+            action_dims=1,
+            gymnasium_id="MountainCarContinuous-v0",
+        ),
     )
 }
 
@@ -187,10 +254,33 @@ def make_env(env_id: str) -> tuple[Any, Any, EnvSpec]:
     return (*spec.make(), spec)
 
 
+def is_continuous(space: Any) -> bool:
+    """Whether a gymnax action space is a box of reals (else it has `n` discrete actions)."""
+    return not hasattr(space, "n") and hasattr(space, "low") and hasattr(space, "high")
+
+
 def env_dims(env: Any, env_params: Any) -> tuple[int, int]:
-    """Observation size and number of discrete actions."""
+    """Observation size, and the number of discrete actions or the size of the action box."""
     obs_dim = int(env.observation_space(env_params).shape[0])
-    return obs_dim, int(env.action_space(env_params).n)
+    space = env.action_space(env_params)
+    if is_continuous(space):
+        return obs_dim, int(math.prod(space.shape))
+    return obs_dim, int(space.n)
+
+
+def action_bounds(env: Any, env_params: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """`(low, high)` of a continuous action space, one float per action dimension."""
+    return box_bounds(env.action_space(env_params))
+
+
+def box_bounds(space: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """`(low, high)` of a gymnax `Box`, broadcast to its shape and flattened."""
+    shape = tuple(space.shape)
+    low, high = (
+        tuple(float(v) for v in np.broadcast_to(np.asarray(b, np.float64), shape).ravel())
+        for b in (space.low, space.high)
+    )
+    return low, high
 
 
 class Trajectory(NamedTuple):

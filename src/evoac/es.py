@@ -400,7 +400,7 @@ def population_strategy(
 
 
 @dataclass(frozen=True)
-class ESSettings(PopulationSettings, ExplorationSettings):
+class ESSettings(distributions.ActionSettings, PopulationSettings, ExplorationSettings):
     """The ES settings every ES-based algorithm shares; `ESConfig` adds the paper variant.
 
     The exploration options (observation normalisation, novelty search) are documented in
@@ -420,7 +420,9 @@ class ESSettings(PopulationSettings, ExplorationSettings):
     )
     antithetic: bool = option(False, "mirrored noise pairs eps, -eps")
     keep_parent: bool = option(False, "best ES: keep the parent unless a child beats it")
-    greedy_actions: bool = option(True, "candidates act greedily (argmax) in their episode")
+    greedy_actions: bool = option(
+        True, "candidates act greedily (argmax; continuous: the mean) in their episode"
+    )
     candidate_lanes: int = option(
         4, "lanes per seed the candidates' episodes take turns on (0: one each)", low=0
     )
@@ -470,11 +472,15 @@ class ES:
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, self.num_actions = env_dims(env, env_params)
-        self.distribution = distributions.for_env(env, env_params)
+        self.distribution = distributions.for_env(env, env_params, config)
         if actor is None:
             norm = (config.obs_norm, config.obs_norm_clip)
             actor = networks.make_actor(
-                config.actor_hidden, self.distribution.out_dim, config.activation, *norm
+                config.actor_hidden,
+                self.distribution.out_dim,
+                config.activation,
+                *norm,
+                **self.distribution.actor_options,
             )
         self.actor = actor
         self.novelty = NoveltySearch.from_settings(config)

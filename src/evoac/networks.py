@@ -21,6 +21,10 @@ class MLP(nn.Module):
     With `obs_norm`, the input is first normalised by running statistics held in the
     non-trainable variable collection `"obs_norm"` (see `evoac.exploration`); gradients do not
     reach them, and the `"params"` are initialised exactly as without it.
+
+    With `log_std_init` (a Gaussian actor), the `"params"` also hold a state-independent
+    `"log_std"` vector of `out_dim` entries, initialised to that value, and the output is
+    `[..., 2 * out_dim]`: the linear layer's means, then `log_std` broadcast beside them.
     """
 
     hidden_sizes: Sequence[int]
@@ -28,6 +32,7 @@ class MLP(nn.Module):
     activation: str = "relu"
     obs_norm: bool = False
     obs_norm_clip: float = 10.0
+    log_std_init: float | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -41,7 +46,20 @@ class MLP(nn.Module):
             x = exploration.normalize(jax.lax.stop_gradient(stats), x, self.obs_norm_clip)
         for size in self.hidden_sizes:
             x = act(nn.Dense(size)(x))
-        return nn.Dense(self.out_dim)(x)
+        out = nn.Dense(self.out_dim)(x)
+        if self.log_std_init is None:
+            return out
+        init = nn.initializers.constant(self.log_std_init)
+        return with_log_std(out, self.param(LOG_STD, init, (self.out_dim,)))
+
+
+LOG_STD = "log_std"
+"""The name of a Gaussian actor's log-std parameter in its `"params"`."""
+
+
+def with_log_std(means: jax.Array, log_std: jax.Array) -> jax.Array:
+    """`[..., d]` means and a `[d]` log-std as one `[..., 2d]` output."""
+    return jnp.concatenate([means, jnp.broadcast_to(log_std, means.shape)], -1)
 
 
 def make_actor(
@@ -50,10 +68,12 @@ def make_actor(
     activation: str = "relu",
     obs_norm: bool = False,
     obs_norm_clip: float = 10.0,
+    log_std_init: float | None = None,
 ) -> MLP:
-    """Policy network: the MLP outputs the `out_dim` parameters of the action distribution
-    (`evoac.distributions`; a categorical's logits, one per action)."""
-    return MLP(tuple(hidden_sizes), out_dim, activation, obs_norm, obs_norm_clip)
+    """Policy network: the MLP outputs the parameters of the action distribution
+    (`evoac.distributions`): a categorical's logits, one per action (`out_dim` of them), or a
+    Gaussian's `out_dim` means and its log-std parameter (with `log_std_init`)."""
+    return MLP(tuple(hidden_sizes), out_dim, activation, obs_norm, obs_norm_clip, log_std_init)
 
 
 def make_critic(
@@ -113,7 +133,8 @@ def forward(net: MLP, variables: Any, x: jax.Array) -> jax.Array:
     act = ACTIVATIONS[net.activation]
     for i in range(len(net.hidden_sizes)):
         x = act(_dense_without_dot(x, **layers[f"Dense_{i}"]))
-    return _dense_without_dot(x, **layers[f"Dense_{len(net.hidden_sizes)}"])
+    out = _dense_without_dot(x, **layers[f"Dense_{len(net.hidden_sizes)}"])
+    return out if net.log_std_init is None else with_log_std(out, layers[LOG_STD])
 
 
 ACTIVATION_GRADS = {  # the derivative from the activation's output (all the backward keeps)
@@ -160,6 +181,8 @@ def batch_apply(net: MLP) -> Any:
     act, act_grad = ACTIVATIONS[net.activation], ACTIVATION_GRADS[net.activation]
     depth = len(net.hidden_sizes)
 
+    gaussian = net.log_std_init is not None
+
     def run(variables: Any, x: jax.Array) -> tuple[jax.Array, list]:
         if net.obs_norm:
             x = exploration.normalize(variables[exploration.OBS_NORM], x, net.obs_norm_clip)
@@ -169,6 +192,8 @@ def batch_apply(net: MLP) -> Any:
             x = _dense(x, **variables["params"][f"Dense_{i}"])
             if i < depth:
                 x = act(x)
+        if gaussian:
+            x = with_log_std(x, variables["params"][LOG_STD])
         return x, inputs
 
     @jax.custom_vjp
@@ -182,6 +207,9 @@ def batch_apply(net: MLP) -> Any:
     def backward_pass(residuals, dy):
         variables, inputs = residuals
         grads = {}
+        if gaussian:  # the log-std is broadcast over the steps: its gradient sums over them
+            dy, d_log_std = dy[..., : net.out_dim], dy[..., net.out_dim :]
+            grads[LOG_STD] = d_log_std.sum(tuple(range(dy.ndim - 1)))
         for i in reversed(range(depth + 1)):
             kernel = variables["params"][f"Dense_{i}"]["kernel"]
             dkernel, dbias, dx = _dense_grads(inputs[i], dy, kernel, need_dx=i > 0)
