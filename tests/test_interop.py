@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from evoac import cli, networks
-from evoac.envs import gymnasium_twins, make_env, rollout
+from evoac.envs import action_bounds, gymnasium_twins, make_env, rollout
 from evoac.interop import evaluate_run, make_gymnasium_env
 from evoac.policy import load_run
 
@@ -126,5 +126,11 @@ def test_every_gymnasium_twin_exists_with_the_same_horizon(env_id):
     gym_obs, _ = env.reset(seed=0)
     jax_env, env_params, _ = make_env(env_id)
     assert gym_obs.shape == jax_env.observation_space(env_params).shape
-    assert env.action_space.n == jax_env.action_space(env_params).n
+    space = jax_env.action_space(env_params)
+    if hasattr(space, "n"):
+        assert env.action_space.n == space.n
+    else:  # the same box
+        assert env.action_space.shape == space.shape
+        bounds = (tuple(env.action_space.low), tuple(env.action_space.high))
+        assert bounds == action_bounds(jax_env, env_params)
     env.close()
