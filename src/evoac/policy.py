@@ -1,4 +1,5 @@
-"""Trained policies as plain callables: a numpy observation in, an integer action out.
+"""Trained policies as plain callables: a numpy observation in, an action out (an int for a
+discrete action space, a float32 array inside the bounds for a continuous one).
 
     policy = evoac.load_policy("runs/a2c-CartPole-v0", seed=3)
     env = gymnasium.make("CartPole-v0")
@@ -43,6 +44,7 @@ class TrainedRun:
     spec: EnvSpec
     obs_dim: int
     num_actions: int
+    """Discrete actions, or the size of a continuous action box (`envs.env_dims`)."""
     params: Any
     """Actor parameters of every seed, stacked on a leading seed axis."""
     summary: dict | None
@@ -137,10 +139,11 @@ def load_run(run_dir: str | Path) -> TrainedRun:
 
 
 class Policy:
-    """The final actor of one seed: call it on one observation (-> int) or a batch (-> ints).
+    """The final actor of one seed: call it on one observation (-> int) or a batch (-> ints);
+    for a continuous action space, float32 arrays `[dims]` (`[n, dims]`), clipped to the box.
 
-    Greedy (the most likely action) by default; with `stochastic=True` it samples from the
-    action distribution (`distribution`, default categorical) using `rng` (a
+    Greedy (the most likely action, a Gaussian's mean) by default; with `stochastic=True` it
+    samples from the action distribution (`distribution`, default categorical) using `rng` (a
     `numpy.random.Generator` or a seed).
     """
 
@@ -198,7 +201,7 @@ def load_policy(
     """The final policy of `seed` (default: the run's first seed) of a finished run.
 
     Returns a callable mapping one numpy observation to an int action (a batch to an int
-    array); no JAX knowledge is needed to use it, e.g. in a plain Gymnasium loop. `rng` seeds
-    the sampling of `stochastic=True`.
+    array; continuous actions: float32 arrays inside the bounds); no JAX knowledge is needed
+    to use it, e.g. in a plain Gymnasium loop. `rng` seeds the sampling of `stochastic=True`.
     """
     return load_run(run_dir).policy(seed, stochastic=stochastic, rng=rng)
