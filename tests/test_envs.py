@@ -1,6 +1,7 @@
 """Environment specs, masked whole-episode rollouts (pinned to a plain masked scan), and
 parity with the Gymnasium twins."""
 
+import dataclasses
 import itertools
 import subprocess
 import sys
@@ -83,6 +84,9 @@ def test_continuous_env_specs_their_dims_and_bounds(env_id, horizon, threshold, 
     assert env_dims(env, params)[1] == 1
     assert action_bounds(env, params) == ((-bound,), (bound,))
     assert isinstance(env, ClipActions)
+    wrong = dataclasses.replace(spec, action_dims=2)
+    with pytest.raises(EvoacError, match="action_dims=2, but the env's action box has 1"):
+        wrong.make()
 
 
 def test_a_continuous_env_sees_its_actions_clipped_to_the_bounds():

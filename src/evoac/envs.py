@@ -122,6 +122,12 @@ class EnvSpec:
         env, params = self.factory() if self.factory is not None else gymnax.make(self.gymnax_id)
         if self.action_space == "continuous":
             env = ClipActions(env)
+            dims = env_dims(env, params)[1]
+            if dims != self.action_dims:
+                raise EvoacError(
+                    f"environment {self.id!r}: action_dims={self.action_dims}, but the env's "
+                    f"action box has {dims}"
+                )
         return env, params.replace(max_steps_in_episode=self.horizon)
 
 
