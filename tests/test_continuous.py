@@ -3,6 +3,7 @@ the bounds, evaluation on both backends, rendering, and one-line errors for sett
 other action type."""
 
 import contextlib
+import csv
 import io
 
 import jax
@@ -83,3 +84,21 @@ def test_a_continuous_only_setting_on_a_discrete_env_is_one_line_and_exit_2(algo
     assert len(lines) == 1
     assert "log_std_init=-0.5 applies only to continuous action spaces" in lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def test_a2c_learns_to_swing_the_pendulum_up(tmp_path):
+    run = RunConfig(
+        algo="a2c", env_id="Pendulum-v1", num_seeds=2, max_episodes=3000, eval_every=1000,
+        eval_episodes=10, early_stop=False,
+    )  # fmt: skip
+    out = tmp_path / "a2c"
+    train(run, build_config("a2c", preset="pendulum"), out=out, progress=False)
+    with open(out / "curves.csv") as f:
+        rows = [row for row in csv.DictReader(f) if row["eval_return_mean"] not in ("", "nan")]
+    evaluations = {}
+    for row in rows:
+        evaluations.setdefault(int(row["train_episodes"]), []).append(
+            float(row["eval_return_mean"])
+        )
+    assert np.mean(evaluations[1000]) < -800  # about -1100 (a random policy: about -1200)
+    assert np.mean(evaluations[3000]) > -600  # about -330

@@ -62,6 +62,23 @@ _EXPLORE_ES_TEXT = (
 )
 
 
+# Continuous control, tried by hand on Pendulum-v1 (2 seeds: greedy evaluations about -200 after
+# 5000 episodes, where the paper's settings stay below -1300).
+_PENDULUM_A2C = {
+    "episodes_per_update": 8,
+    "normalize_advantages": True,
+    "gamma": 0.95,
+    "actor_lr": 0.003,
+    "critic_lr": 0.003,
+    "actor_hidden": (64,),
+    "critic_hidden": (64,),
+}
+_PENDULUM_A2C_TEXT = (
+    "Pendulum-v1: 8 episodes/update, normalised advantages, gamma 0.95, Adam 0.003, "
+    "64-unit actor and critic"
+)
+
+
 def register(entry: AlgorithmEntry) -> AlgorithmEntry:
     ALGORITHMS[entry.name] = entry
     return entry
@@ -73,10 +90,11 @@ register(
         description="episodic advantage actor-critic with Monte-Carlo returns (paper 2.1)",
         config_cls=A2CConfig,
         build=A2C,
-        presets={"paper": {}, "tuned": {"critic_lr": 0.03}},
+        presets={"paper": {}, "tuned": {"critic_lr": 0.03}, "pendulum": _PENDULUM_A2C},
         preset_descriptions={
             "paper": "critic 10 ReLU units, gamma 0.99, Adam 0.01, 1 episode/update",
             "tuned": "critic Adam 0.03 (scripts/sweeps/a2c.md)",
+            "pendulum": _PENDULUM_A2C_TEXT,
         },
         default_max_episodes=1000,
     )
