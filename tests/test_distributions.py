@@ -236,3 +236,37 @@ def test_gaussian_acts_with_the_mean_or_a_draw_and_numpy_actions_are_clipped_flo
     one = GAUSSIAN.numpy_action(host[0], np.random.default_rng(1))
     np.testing.assert_array_equal(one, GAUSSIAN.numpy_action(host[0], np.random.default_rng(1)))
     assert one.shape == (3,)
+
+
+TANH = DiagonalGaussian((-2.0,), (3.0,), 0.0, squash="tanh")
+
+
+def test_a_tanh_squashed_gaussian_stays_inside_the_bounds_and_its_density_integrates_to_one():
+    outputs = networks.with_log_std(jnp.array([[0.7]]), jnp.array([-0.3]))
+    samples = jax.vmap(lambda k: TANH.sample(k, outputs))(
+        jax.random.split(jax.random.PRNGKey(0), 5000)
+    )
+    assert ((samples > -2.0) & (samples < 3.0)).all()
+    np.testing.assert_allclose(TANH.mode(outputs), 0.5 + 2.5 * np.tanh(0.7), rtol=1e-6)
+    grid = np.linspace(-2.0, 3.0, 200_001, dtype=np.float32)[1:-1, None, None]
+    density = np.exp(np.asarray(TANH.log_prob(outputs, jnp.asarray(grid)), np.float64))
+    assert np.trapezoid(density[:, 0], grid[:, 0, 0]) == pytest.approx(1.0, abs=2e-3)
+    # the draw's own log-prob: the pre-squash normal's less the log-Jacobian
+    u = np.arctanh((np.asarray(samples[:5]) - 0.5) / 2.5)
+    expected = scipy.stats.norm(0.7, np.exp(-0.3)).logpdf(u) - np.log(2.5 * (1 - np.tanh(u) ** 2))
+    np.testing.assert_allclose(TANH.log_prob(outputs, samples[:5]), expected[..., 0], rtol=1e-3)
+    action = TANH.numpy_action(np.asarray(outputs), np.random.default_rng(0))
+    assert action.dtype == np.float32 and -2.0 < action[0, 0] < 3.0
+
+
+def test_tanh_squash_is_an_option_of_continuous_envs_only():
+    env, env_params, _ = make_env("Pendulum-v1")
+    a2c = A2C(A2CConfig(action_squash="tanh"), env, env_params, 200)
+    assert a2c.distribution.squash == "tanh"
+    state, _ = jax.jit(a2c.step)(a2c.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state))
+    env, env_params, _ = make_env("CartPole-v0")
+    with pytest.raises(EvoacError, match="^action_squash=tanh applies only to continuous"):
+        A2C(A2CConfig(action_squash="tanh"), env, env_params, 200)
+    with pytest.raises(EvoacError, match="needs finite action bounds"):
+        DiagonalGaussian((-np.inf,), (1.0,), squash="tanh")

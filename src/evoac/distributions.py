@@ -223,10 +223,20 @@ class ActionSettings:
         "continuous actions: initial log-std of the Gaussian policy (state-independent, "
         "trained with the actor)",
     )
+    action_squash: str = option(
+        "clip",
+        "continuous actions: clip (the env clips a Gaussian sample) or tanh (a tanh-squashed "
+        "Gaussian scaled to the bounds)",
+        choices=("clip", "tanh"),
+    )
 
 
-CONTINUOUS_ONLY = ("log_std_init",)
+CONTINUOUS_ONLY = ("log_std_init", "action_squash")
 """`ActionSettings` fields that discrete action spaces refuse away from their defaults."""
+
+
+TANH_EPS = 1e-6
+"""How far inside +-1 a squashed action is kept before atanh (the bounds map to infinity)."""
 
 
 @dataclass(frozen=True)
@@ -239,11 +249,38 @@ class DiagonalGaussian:
     log-probabilities are those of the unclipped sample (the PPO / Stable-Baselines3
     convention), and the env sees the action clipped to `[low, high]` (`envs.ClipActions`;
     `numpy_action` clips for a host env). The greedy action is the mean.
+
+    With `squash="tanh"` the action is `center + half_width * tanh(u)` of a Gaussian draw `u`,
+    inside the bounds (which must then be finite); its log-probability has the change of
+    variables (`log N(u) - sum log(half_width * (1 - tanh(u)**2))`, with `u` recovered by
+    atanh, as in SAC), and the entropy is the pre-squash Gaussian's (the squashed one has no
+    closed form). The greedy action is the squashed mean.
     """
 
     low: tuple[float, ...]
     high: tuple[float, ...]
     log_std_init: float = LOG_STD_INIT
+    squash: str = "clip"
+
+    def __post_init__(self) -> None:
+        if self.squash not in ("clip", "tanh"):
+            raise EvoacError(f"action_squash={self.squash!r} is not one of clip, tanh")
+        if self.squash == "tanh" and not np.isfinite(self.low + self.high).all():
+            raise EvoacError(
+                "action_squash=tanh needs finite action bounds; this env's are "
+                f"{self.low}..{self.high} (use action_squash=clip)"
+            )
+
+    def _box(self) -> tuple[np.ndarray, np.ndarray]:
+        """`(center, half_width)` of the bounds, float32."""
+        low, high = np.asarray(self.low, np.float32), np.asarray(self.high, np.float32)
+        return (high + low) / 2, (high - low) / 2
+
+    def _squashed(self, u: jax.Array) -> jax.Array:
+        if self.squash == "clip":
+            return u
+        center, half = self._box()
+        return center + half * jnp.tanh(u)
 
     @property
     def out_dim(self) -> int:
@@ -259,22 +296,31 @@ class DiagonalGaussian:
 
     def sample(self, key: jax.Array, outputs: jax.Array) -> jax.Array:
         mean, log_std = self.split(outputs)
-        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
+        noise = jax.random.normal(key, mean.shape, mean.dtype)
+        return self._squashed(mean + jnp.exp(log_std) * noise)
 
     def mode(self, outputs: jax.Array) -> jax.Array:
-        """The mean action."""
-        return self.split(outputs)[0]
+        """The mean action (squashed with tanh)."""
+        return self._squashed(self.split(outputs)[0])
 
     def action(self, outputs: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
         return self.mode(outputs) if greedy else self.sample(key, outputs)
 
     def log_prob(self, outputs: jax.Array, actions: jax.Array) -> jax.Array:
-        """`log pi(a|s)`: the sum over the action dims of each normal's log-density."""
+        """`log pi(a|s)`: the sum over the action dims of each normal's log-density (tanh: of
+        the pre-squash draw, less the log-Jacobian of the squash)."""
         mean, log_std = self.split(outputs)
+        correction = 0.0
+        if self.squash == "tanh":
+            center, half = self._box()
+            y = jnp.clip((actions - center) / half, -1.0 + TANH_EPS, 1.0 - TANH_EPS)
+            actions = jnp.arctanh(y)
+            correction = (np.log(half) + jnp.log1p(-y * y)).sum(-1)
         z = (actions - mean) * jnp.exp(-log_std)
-        return (-0.5 * z * z - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+        return (-0.5 * z * z - log_std - 0.5 * np.log(2 * np.pi)).sum(-1) - correction
 
     def entropy(self, outputs: jax.Array) -> jax.Array:
+        """The Gaussian's entropy (tanh: before the squash)."""
         log_std = self.split(outputs)[1]
         return (log_std + 0.5 * (1.0 + np.log(2 * np.pi))).sum(-1)
 
@@ -292,7 +338,8 @@ class DiagonalGaussian:
         greedy: bool,
         apply: Apply = networks.apply,
     ) -> jax.Array:
-        """The (unclipped) action of `net` with `variables` at `obs`: the mean if `greedy`."""
+        """The action of `net` with `variables` at `obs` (unclipped; the env clips): the mean
+        if `greedy`."""
         return self.action(apply(net, variables, obs), key, greedy)
 
     def log_prob_and_entropy_fn(
@@ -318,6 +365,9 @@ class DiagonalGaussian:
         mean, log_std = self.split(np.asarray(outputs, np.float64))
         if rng is not None:
             mean = mean + np.exp(log_std) * rng.standard_normal(mean.shape)
+        if self.squash == "tanh":
+            center, half = self._box()
+            mean = center + half * np.tanh(mean)
         return self.clip_numpy(mean)
 
 
@@ -329,7 +379,8 @@ def for_action_space(space: Any, settings: Any = None) -> Categorical | Diagonal
     """
     if is_continuous(space):
         low, high = box_bounds(space)
-        return DiagonalGaussian(low, high, getattr(settings, "log_std_init", LOG_STD_INIT))
+        log_std_init = getattr(settings, "log_std_init", LOG_STD_INIT)
+        return DiagonalGaussian(low, high, log_std_init, getattr(settings, "action_squash", "clip"))
     if hasattr(space, "n"):
         for name in CONTINUOUS_ONLY:
             default = ActionSettings.__dataclass_fields__[name].default
