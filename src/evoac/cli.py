@@ -286,8 +286,8 @@ def reproduce(
     variants: Annotated[
         str,
         typer.Option(
-            help="candidate actions, comma-separated: greedy (argmax), sampled, or both; "
-            "algorithms with one variant run it"
+            help="candidate actions, comma-separated: greedy (argmax or the mean), sampled, "
+            "or both; algorithms with one variant run it"
         ),
     ] = "greedy,sampled",
     early_stop: Annotated[
@@ -346,6 +346,9 @@ def plot(
     print(f"wrote {len(paths)} files to {out}")
 
 
+STOCHASTIC_HELP = "sample actions instead of the greedy one (argmax or the mean)"
+
+
 def _strategy_algorithms() -> list[str]:
     """The algorithms whose config has a `strategy` field."""
     from evoac.registry import ALGORITHMS
@@ -369,7 +372,7 @@ def list_all() -> None:
     print("environments:")
     for env_id, spec in ENV_SPECS.items():
         print(
-            f"  {env_id:<14} {spec.description}; horizon {spec.horizon}, first-hit threshold "
+            f"  {env_id:<25} {spec.description}; horizon {spec.horizon}, first-hit threshold "
             f"{spec.threshold:g}, solve score {spec.solve_score:g}"
         )
     print("presets:")
@@ -387,7 +390,7 @@ def eval_run(
     backend: Annotated[
         str, typer.Option(help="gymnasium (the real Gymnasium env of the same id) or gymnax")
     ] = "gymnasium",
-    stochastic: Annotated[bool, typer.Option(help="sample actions instead of the argmax")] = False,
+    stochastic: Annotated[bool, typer.Option(help=STOCHASTIC_HELP)] = False,
     eval_seed: Annotated[int, typer.Option(help="seed of the evaluation episodes")] = 0,
 ) -> None:
     """Score every seed's final policy; print the returns and write RUN_DIR/eval.json."""
@@ -405,7 +408,7 @@ def render(
     out: Annotated[Path, typer.Option(help="GIF file to write")],
     seed: Annotated[int | None, typer.Option(help="which seed's policy [the run's first]")] = None,
     episode_seed: Annotated[int, typer.Option(help="seed of the episode's start state")] = 0,
-    stochastic: Annotated[bool, typer.Option(help="sample actions instead of the argmax")] = False,
+    stochastic: Annotated[bool, typer.Option(help=STOCHASTIC_HELP)] = False,
     fps: Annotated[int, typer.Option(help="frames per second of the GIF")] = 30,
 ) -> None:
     """Record one episode of a trained policy in Gymnasium (rgb_array) as a GIF.

@@ -47,6 +47,7 @@ from evoac.algorithm import (
     TRAIN_STEPS,
 )
 from evoac.config import option
+from evoac.distributions import ActionSettings
 from evoac.envs import EvoacError, env_dims
 from evoac.exploration import ObsNormSettings
 
@@ -55,7 +56,7 @@ NO_RETURN = float(jnp.finfo(jnp.float32).min)
 
 
 @dataclass(frozen=True)
-class PPOConfig(ObsNormSettings):
+class PPOConfig(ActionSettings, ObsNormSettings):
     actor_hidden: tuple[int, ...] = option((64, 64), "actor hidden layer sizes", low=1)
     critic_hidden: tuple[int, ...] = option((64, 64), "critic hidden layer sizes", low=1)
     activation: str = option("tanh", "hidden activation", choices=("relu", "tanh"))
@@ -160,10 +161,14 @@ class PPO:
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, _ = env_dims(env, env_params)
-        self.distribution = distributions.for_env(env, env_params)
+        self.distribution = distributions.for_env(env, env_params, config)
         norm = (config.obs_norm, config.obs_norm_clip)
         self.actor = networks.make_actor(
-            config.actor_hidden, self.distribution.out_dim, config.activation, *norm
+            config.actor_hidden,
+            self.distribution.out_dim,
+            config.activation,
+            *norm,
+            **self.distribution.actor_options,
         )
         self.critic = networks.make_critic(config.critic_hidden, config.activation, *norm)
         self.actor_scores = self.distribution.log_prob_and_entropy_fn(self.actor)

@@ -38,7 +38,9 @@ class RunConfig:
     )
     eval_every: int = option(50, "training episodes between evaluations", low=1)
     eval_episodes: int = option(100, "episodes per evaluation", low=1)
-    eval_greedy: bool = option(True, "evaluate the greedy (argmax) policy")
+    eval_greedy: bool = option(
+        True, "evaluate the greedy policy (argmax; continuous actions: the mean)"
+    )
     early_stop: bool = option(True, "a seed stops training once it is solved and hit")
     chunk_blocks: int = option(0, "eval blocks per compiled chunk (0: about 20 chunks)", low=0)
     confirm_episodes: int = option(
