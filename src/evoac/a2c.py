@@ -99,15 +99,7 @@ class A2C:
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, self.num_actions = env_dims(env, env_params)
         self.distribution = distributions.for_env(env, env_params, config)
-        norm = (config.obs_norm, config.obs_norm_clip)
-        self.actor = networks.make_actor(
-            config.actor_hidden,
-            self.distribution.out_dim,
-            config.activation,
-            *norm,
-            **self.distribution.actor_options,
-        )
-        self.critic = networks.make_critic(config.critic_hidden, config.activation, *norm)
+        self.actor, self.critic = networks.actor_and_critic(config, self.distribution)
         # The update's forward passes (a gradient through flax's `apply` is slower).
         self.actor_scores = self.distribution.log_prob_and_entropy_fn(self.actor)
         self.critic_batch = networks.batch_apply(self.critic)

@@ -86,6 +86,31 @@ class Composition:
         return self.hybrid(config, env, env_params, horizon, learner=learner)
 
 
+class Hybrid:
+    """What both hybrids hold: their config, the env, and the `learner`, whose actor and action
+    distribution are the policy's; `build` sets up the rest (and the `strategy`, None: the
+    one the config names)."""
+
+    def __init__(
+        self,
+        config: Any,
+        env: Any,
+        env_params: Any,
+        horizon: int,
+        *,
+        learner: Learner,
+        strategy: Strategy | None = None,
+    ):
+        self.config = config
+        self.env, self.env_params, self.horizon = env, env_params, horizon
+        self.learner = learner
+        self.actor, self.distribution = learner.actor, learner.distribution
+        self.build(strategy)
+
+    def build(self, strategy: Strategy | None) -> None:
+        raise NotImplementedError
+
+
 # ---- Vanilla hybrids ---------------------------------------------------------------------------
 
 
@@ -114,7 +139,7 @@ class VanillaEA2CState(struct.PyTreeNode):
     archive: Any = None  # novelty archive of the ES part (novelty_weight > 0)
 
 
-class VanillaHybrid:
+class VanillaHybrid(Hybrid):
     """One ES generation, then one learner update from the ES result, every iteration.
 
     The ES generation is re-centred on the current actor (`with_mean` of the flattened
@@ -138,22 +163,14 @@ class VanillaHybrid:
     observations of the ES candidates and of the learner's episodes alike.
     """
 
-    def __init__(
-        self,
-        config: VanillaSettings,
-        env: Any,
-        env_params: Any,
-        horizon: int,
-        *,
-        learner: Learner,
-        strategy: Strategy | None = None,
-    ):
-        self.config = config
-        self.learner = learner
+    config: VanillaSettings
+
+    def build(self, strategy: Strategy | None) -> None:
+        config, learner = self.config, self.learner
         es_config = project(config, ESConfig, selection=config.es_update)
-        self.es = ES(es_config, env, env_params, horizon, actor=learner.actor, strategy=strategy)
+        args = (self.env, self.env_params, self.horizon)
+        self.es = ES(es_config, *args, actor=learner.actor, strategy=strategy)
         self.strategy = self.es.strategy
-        self.actor, self.distribution = learner.actor, learner.distribution
         self.episodes_per_iteration = (
             self.es.episodes_per_iteration + learner.episodes_per_iteration
         )
@@ -275,7 +292,7 @@ class EA2CState(struct.PyTreeNode):
     archive: Any = None  # novelty archive (novelty_weight > 0)
 
 
-class EvolutionaryHybrid:
+class EvolutionaryHybrid(Hybrid):
     """A population of learners; the best becomes the parent of the next population.
 
     Every generation, the learner trains every member (vmapped) for `member_episodes`
@@ -316,21 +333,11 @@ class EvolutionaryHybrid:
     children inherit the parent's.
     """
 
-    def __init__(
-        self,
-        config: EvolutionarySettings,
-        env: Any,
-        env_params: Any,
-        horizon: int,
-        *,
-        learner: Learner,
-        strategy: Strategy | None = None,
-    ):
-        self.config = config
-        self.env, self.env_params, self.horizon = env, env_params, horizon
-        self.learner = learner
+    config: EvolutionarySettings
+
+    def build(self, strategy: Strategy | None) -> None:
+        config, learner = self.config, self.learner
         self.name = f"e{learner.name}"  # the namespace of its metrics: ea2c/fitness_best
-        self.actor, self.distribution = learner.actor, learner.distribution
         per_update = learner.episodes_per_update
         if config.member_episodes % per_update:
             raise EvoacError(

@@ -86,6 +86,21 @@ def make_critic(
     return MLP(tuple(hidden_sizes), 1, activation, obs_norm, obs_norm_clip)
 
 
+def actor_and_critic(config: Any, distribution: Any) -> tuple[MLP, MLP]:
+    """The actor (outputs and options for `distribution`) and the critic that an
+    actor-critic learner's `config` (`actor_hidden`, `critic_hidden`, `activation`,
+    `obs_norm`, `obs_norm_clip`) asks for."""
+    norm = (config.obs_norm, config.obs_norm_clip)
+    actor = make_actor(
+        config.actor_hidden,
+        distribution.out_dim,
+        config.activation,
+        *norm,
+        **distribution.actor_options,
+    )
+    return actor, make_critic(config.critic_hidden, config.activation, *norm)
+
+
 def init_params(net: MLP, key: jax.Array, obs_dim: int) -> Any:
     return net.init(key, jnp.zeros((obs_dim,)))
 
