@@ -22,8 +22,8 @@ from evoac.algorithm import (
     source_return_max,
 )
 from evoac.envs import env_dims
-from evoac.es import make_strategy, strategy_names
 from evoac.registry import ALGORITHMS, build_config, get_entry
+from evoac.strategies import make_strategy, strategy_names
 
 SMALL = {"population_size": 4, "a2c_episodes": 1}
 """Overrides (where a config has the field) that keep every algorithm's compile small."""

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from evoac.envs import EvoacError
-from evoac.es import (
+from evoac.strategies import (
     BestES,
     WeightedES,
     centered_rank_shaping,

@@ -7,8 +7,8 @@ import pytest
 
 from evoac.cli import main
 from evoac.envs import EvoacError
-from evoac.es import EVOSAX_STRATEGIES, EvosaxES, make_strategy, strategy_names
 from evoac.registry import build_config
+from evoac.strategies import EVOSAX_STRATEGIES, EvosaxES, make_strategy, strategy_names
 
 NUM_DIMS = 6
 TARGET = jnp.linspace(-1.0, 1.0, NUM_DIMS)

@@ -140,7 +140,7 @@ class Learner(Algorithm, Protocol):
 
 @runtime_checkable
 class Strategy(Protocol):
-    """An evolution strategy on flat parameter vectors, fitness maximised (`evoac.es`).
+    """An evolution strategy on flat parameter vectors, fitness maximised (`evoac.strategies`).
 
     Static settings in the object, its state an immutable pytree:
 

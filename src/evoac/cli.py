@@ -363,8 +363,8 @@ def _strategy_algorithms() -> list[str]:
 def list_all() -> None:
     """List algorithms, environments, presets and ES strategies."""
     from evoac.envs import ENV_SPECS
-    from evoac.es import STRATEGY_DESCRIPTIONS
     from evoac.registry import ALGORITHMS
+    from evoac.strategies import STRATEGY_DESCRIPTIONS
 
     print("algorithms:")
     for name, entry in ALGORITHMS.items():

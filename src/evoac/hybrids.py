@@ -42,15 +42,9 @@ from evoac.algorithm import (
 )
 from evoac.config import option
 from evoac.envs import EvoacError, episode_returns
-from evoac.es import (
-    ES,
-    ESConfig,
-    ESSettings,
-    PopulationSettings,
-    population_strategy,
-    selection_option,
-)
+from evoac.es import ES, ESConfig, ESSettings, selection_option
 from evoac.exploration import EpisodeSummary, NoveltySearch, NoveltySettings
+from evoac.strategies import PopulationSettings, population_strategy
 
 
 def project(config: Any, config_cls: type, **values: Any) -> Any:
@@ -288,8 +282,8 @@ class EvolutionaryHybrid:
     share their keys, so members are compared on the same start states (common random
     numbers), not on their luck in drawing them.
 
-    Spawning: with the `paper` strategy (an `evoac.es.BestES`), the next population is the
-    parent (if `elitism`) plus copies whose actor parameters get Gaussian noise of std
+    Spawning: with the `paper` strategy (an `evoac.strategies.BestES`), the next population is
+    the parent (if `elitism`) plus copies whose actor parameters get Gaussian noise of std
     `noise_std`. With an evosax strategy, the trained members' actors are told back with their
     fitness (the CEM-RL pattern) and the next actors are asked from the strategy (again with the
     parent as the elite). Either way, the noise touches only the actor (`Learner.with_actor`):
