@@ -14,15 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac import envs
 from evoac.envs import (
     ENV_SPECS,
     QUEUE_BLOCK,
     ClipActions,
     EnvSpec,
     EvoacError,
-    _any_lane,
-    _write_row,
     action_bounds,
     env_dims,
     episode_returns,
@@ -32,7 +29,9 @@ from evoac.envs import (
     queued_episode_returns,
     register_env,
     rollout,
+    specs,
 )
+from evoac.envs.rollouts import _any_lane, _write_row
 from evoac.interop import make_gymnasium_env
 
 
@@ -102,7 +101,7 @@ def test_a_continuous_env_sees_its_actions_clipped_to_the_bounds():
 def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_lists(
     monkeypatch,
 ):
-    monkeypatch.setattr(envs, "ENV_SPECS", dict(ENV_SPECS))
+    monkeypatch.setattr(specs, "ENV_SPECS", dict(ENV_SPECS))
     spec = register_env(
         EnvSpec(
             "ShortPole-v0",
@@ -119,7 +118,7 @@ def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_list
     env, params, got = make_env("ShortPole-v0")
     assert got is spec and params.max_steps_in_episode == 50
     twins = gymnasium_twins()
-    assert spec not in twins and len(twins) == len(envs.ENV_SPECS) - 1
+    assert spec not in twins and len(twins) == len(specs.ENV_SPECS) - 1
     _, lengths = jax.jit(lambda k: episode_returns(env, params, balancing_policy, k, 50, 4))(
         jax.random.PRNGKey(0)
     )

@@ -362,7 +362,7 @@ def _strategy_algorithms() -> list[str]:
 
 def list_all() -> None:
     """List algorithms, environments, presets and ES strategies."""
-    from evoac.envs import ENV_SPECS
+    from evoac.envs.specs import ENV_SPECS
     from evoac.es import STRATEGY_DESCRIPTIONS
     from evoac.registry import ALGORITHMS
 
