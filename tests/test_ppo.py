@@ -8,14 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac.algorithm import (
-    LOSSES,
-    TRAIN_EPISODES,
-    TRAIN_RETURN_MAX,
-    TRAIN_RETURN_MEAN,
-    TRAIN_STEPS,
-    Learner,
-)
+from evoac import algorithm
 from evoac.envs import make_env
 from evoac.ppo import NO_RETURN, PPO, PPOConfig, clipped_surrogate, gae
 from evoac.registry import build_config
@@ -147,7 +140,7 @@ def test_rollout_counts_finished_episodes_only_and_carries_the_partial_ones():
         start_obs = np.asarray(state.obs)
         state, batch = rollout(state, jax.random.PRNGKey(10 + i))
         state, metrics = accounting(state, batch)
-        assert int(metrics[TRAIN_STEPS]) == 3 * 25
+        assert int(metrics[algorithm.TRAIN_STEPS]) == 3 * 25
         np.testing.assert_array_equal(np.asarray(batch.obs[0]), start_obs)  # no restart
         terminated, truncated = np.asarray(batch.terminated), np.asarray(batch.truncated)
         assert not (terminated & truncated).any()
@@ -161,9 +154,11 @@ def test_rollout_counts_finished_episodes_only_and_carries_the_partial_ones():
                 finished.append(running[e])
                 last[e], running[e] = running[e], 0
         np.testing.assert_allclose(np.asarray(state.episode_return), running)
-        assert int(metrics[TRAIN_EPISODES]) == len(finished)
-        np.testing.assert_allclose(float(metrics[TRAIN_RETURN_MEAN]), np.mean(finished), 1e-6)
-        assert float(metrics[TRAIN_RETURN_MAX]) == max(finished)
+        assert int(metrics[algorithm.TRAIN_EPISODES]) == len(finished)
+        np.testing.assert_allclose(
+            float(metrics[algorithm.TRAIN_RETURN_MEAN]), np.mean(finished), 1e-6
+        )
+        assert float(metrics[algorithm.TRAIN_RETURN_MAX]) == max(finished)
         # The observation after a step that ended an episode is its final one, not the reset.
         ended = terminated | truncated
         next_obs, obs = np.asarray(batch.next_obs), np.asarray(batch.obs)
@@ -178,28 +173,36 @@ def test_iterations_without_a_finished_episode_report_the_last_finished_returns(
     state = algo.init(jax.random.PRNGKey(0))
     rollout, accounting = jax.jit(algo.rollout), jax.jit(algo.episode_metrics)
     state, metrics = accounting(*rollout(state, jax.random.PRNGKey(1)))
-    assert int(metrics[TRAIN_EPISODES]) == 0
-    assert float(metrics[TRAIN_RETURN_MEAN]) == float(metrics[TRAIN_RETURN_MAX]) == NO_RETURN
+    assert int(metrics[algorithm.TRAIN_EPISODES]) == 0
+    assert (
+        float(metrics[algorithm.TRAIN_RETURN_MEAN])
+        == float(metrics[algorithm.TRAIN_RETURN_MAX])
+        == NO_RETURN
+    )
     assert np.isfinite(NO_RETURN)
     seen = False
     for i in range(40):
         before = np.asarray(state.last_return), np.asarray(state.finished_any)
         state, metrics = accounting(*rollout(state, jax.random.PRNGKey(2 + i)))
-        if int(metrics[TRAIN_EPISODES]) == 0 and before[1].any():
+        if int(metrics[algorithm.TRAIN_EPISODES]) == 0 and before[1].any():
             previous = before[0][before[1]]
-            np.testing.assert_allclose(float(metrics[TRAIN_RETURN_MEAN]), previous.mean(), 1e-6)
-            assert float(metrics[TRAIN_RETURN_MAX]) == previous.max()
+            np.testing.assert_allclose(
+                float(metrics[algorithm.TRAIN_RETURN_MEAN]), previous.mean(), 1e-6
+            )
+            assert float(metrics[algorithm.TRAIN_RETURN_MAX]) == previous.max()
             seen = True
     assert seen
 
 
 def test_ppo_is_a_learner_and_resetting_its_optimizer_keeps_the_critics_moments():
     algo = make_ppo(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1)
-    assert isinstance(algo, Learner) and algo.name == "ppo"
+    assert isinstance(algo, algorithm.Learner) and algo.name == "ppo"
     assert algo.episodes_per_iteration == algo.episodes_per_update == 1
     state = algo.init(jax.random.PRNGKey(0))
     state, metrics = jax.jit(algo.step)(state, jax.random.PRNGKey(1))
-    assert {LOSSES + n for n in ("policy", "value", "entropy", "approx_kl")} <= set(metrics)
+    assert {algorithm.LOSSES + n for n in ("policy", "value", "entropy", "approx_kl")} <= set(
+        metrics
+    )
     other = algo.init(jax.random.PRNGKey(2)).actor_params
     kept = algo.with_actor(state, other)
     assert kept.opt_state is state.opt_state
@@ -233,9 +236,9 @@ def test_ppo_learns_cartpole_v1():
         return jax.lax.scan(algo.step, algo.init(init_key), jax.random.split(key, 120))[1]
 
     metrics = jax.jit(jax.vmap(train))(jax.random.split(jax.random.PRNGKey(0), 3))
-    late = np.asarray(metrics[TRAIN_RETURN_MEAN])[:, -10:].mean()
+    late = np.asarray(metrics[algorithm.TRAIN_RETURN_MEAN])[:, -10:].mean()
     assert late > 150, late  # a random policy's episodes last about 22 steps
-    np.testing.assert_array_equal(np.asarray(metrics[TRAIN_STEPS]), 512)
+    np.testing.assert_array_equal(np.asarray(metrics[algorithm.TRAIN_STEPS]), 512)
 
 
 def test_a_run_through_the_runner(tmp_path):
@@ -270,7 +273,7 @@ def test_a_hybrid_drives_ppo_through_the_learner_members():
         return jax.lax.scan(algo.step, algo.init(key), jax.random.split(key, 2))[1]
 
     metrics = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(0), 2))
-    assert np.isfinite(np.asarray(metrics[TRAIN_RETURN_MEAN])).all()
+    assert np.isfinite(np.asarray(metrics[algorithm.TRAIN_RETURN_MEAN])).all()
     assert "train/return_max/ppo_episode" in metrics
 
 

@@ -98,13 +98,45 @@ def fold_two_actions(net: Any, variables: Any) -> tuple[Any, Any]:
     return net.clone(out_dim=1), variables | {"params": variables["params"] | {last: difference}}
 
 
+class Acting:
+    """Acting from a network's outputs, shared by the distributions: each gives `sample` and
+    `mode`, and may act greedily without the full outputs (`greedy_shortcut`)."""
+
+    def action(self, outputs: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
+        """`mode(outputs)` if `greedy`, else `sample(key, outputs)`."""
+        return self.mode(outputs) if greedy else self.sample(key, outputs)
+
+    def act(
+        self,
+        net: Any,
+        variables: Any,
+        obs: jax.Array,
+        key: jax.Array,
+        greedy: bool,
+        apply: Apply = networks.apply,
+    ) -> jax.Array:
+        """The action of `net` with `variables` at `obs`, its outputs computed by `apply`.
+
+        `apply=networks.forward` (multiply-adds) for one policy over many episodes, the
+        default `networks.apply` elsewhere.
+        """
+        shortcut = self.greedy_shortcut(net, variables, obs, apply) if greedy else None
+        if shortcut is not None:
+            return shortcut
+        return self.action(apply(net, variables, obs), key, greedy)
+
+    def greedy_shortcut(self, net: Any, variables: Any, obs: jax.Array, apply: Apply) -> Any:
+        """The greedy action computed more cheaply than from the outputs, or None."""
+        return None
+
+
 def _sign_action(difference: jax.Array) -> jax.Array:
     """Action 1 where its logit is the larger, else 0 (`argmax` also breaks ties to 0)."""
     return (difference[..., 0] > 0).astype(jnp.int32)
 
 
 @dataclass(frozen=True)
-class Categorical:
+class Categorical(Acting):
     """`num_actions` discrete actions, one logit each (a softmax policy).
 
     With two actions the softmax depends only on the difference of the two logits, so the
@@ -138,10 +170,6 @@ class Categorical:
         """The most likely action (ties to the first)."""
         return jnp.argmax(logits, axis=-1)
 
-    def action(self, logits: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
-        """`mode(logits)` if `greedy`, else `sample(key, logits)`."""
-        return self.mode(logits) if greedy else self.sample(key, logits)
-
     def log_prob_and_entropy(
         self, logits: jax.Array, actions: jax.Array
     ) -> tuple[jax.Array, jax.Array]:
@@ -157,23 +185,11 @@ class Categorical:
         log_probs = jax.nn.log_softmax(logits)
         return -(jnp.exp(log_probs) * log_probs).sum(-1)
 
-    def act(
-        self,
-        net: Any,
-        variables: Any,
-        obs: jax.Array,
-        key: jax.Array,
-        greedy: bool,
-        apply: Apply = networks.apply,
-    ) -> jax.Array:
-        """The action of `net` with `variables` at `obs`, its outputs computed by `apply`.
-
-        `apply=networks.forward` (multiply-adds) for one policy over many episodes, the
-        default `networks.apply` elsewhere. Greedy with two actions: the folded network's sign.
-        """
-        if greedy and self.folds:
+    def greedy_shortcut(self, net: Any, variables: Any, obs: jax.Array, apply: Apply) -> Any:
+        """With two actions: the sign of the folded network's one output."""
+        if self.folds:
             return _sign_action(apply(*fold_two_actions(net, variables), obs))
-        return self.action(apply(net, variables, obs), key, greedy)
+        return None
 
     def log_prob_and_entropy_fn(
         self, net: Any, batch_apply: Callable[[Any], Apply] = networks.batch_apply
@@ -240,7 +256,7 @@ TANH_EPS = 1e-6
 
 
 @dataclass(frozen=True)
-class DiagonalGaussian:
+class DiagonalGaussian(Acting):
     """A box of continuous actions: independent normals, one per dimension.
 
     The actor's linear layer gives the means (`out_dim` = the action dims) and its
@@ -303,9 +319,6 @@ class DiagonalGaussian:
         """The mean action (squashed with tanh)."""
         return self._squashed(self.split(outputs)[0])
 
-    def action(self, outputs: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
-        return self.mode(outputs) if greedy else self.sample(key, outputs)
-
     def log_prob(self, outputs: jax.Array, actions: jax.Array) -> jax.Array:
         """`log pi(a|s)`: the sum over the action dims of each normal's log-density (tanh: of
         the pre-squash draw, less the log-Jacobian of the squash)."""
@@ -328,19 +341,6 @@ class DiagonalGaussian:
         self, outputs: jax.Array, actions: jax.Array
     ) -> tuple[jax.Array, jax.Array]:
         return self.log_prob(outputs, actions), self.entropy(outputs)
-
-    def act(
-        self,
-        net: Any,
-        variables: Any,
-        obs: jax.Array,
-        key: jax.Array,
-        greedy: bool,
-        apply: Apply = networks.apply,
-    ) -> jax.Array:
-        """The action of `net` with `variables` at `obs` (unclipped; the env clips): the mean
-        if `greedy`."""
-        return self.action(apply(net, variables, obs), key, greedy)
 
     def log_prob_and_entropy_fn(
         self, net: Any, batch_apply: Callable[[Any], Apply] = networks.batch_apply

@@ -14,26 +14,12 @@ import numpy as np
 from evoac.config import validate
 from evoac.envs import EvoacError
 from evoac.registry import build_config
+from evoac.runner import rundir
 from evoac.runner.compile import Trainer
 from evoac.runner.history import History
 from evoac.runner.plan import RunConfig
 from evoac.runner.program import SeedCarry
 from evoac.runner.progress import RunProgress
-from evoac.runner.rundir import (
-    atomic_write,
-    check_out_dir,
-    config_digest,
-    config_record,
-    existing_run_files,
-    inspect_run,
-    load_checkpoint,
-    lock_run_dir,
-    prepare_out_dir,
-    remove_stale_temps,
-    save_checkpoint,
-    save_results,
-    to_host,
-)
 from evoac.runner.summary import build_summary
 
 
@@ -73,14 +59,14 @@ def run_trainer(
     start = time.perf_counter() if start is None else start
     if overwrite and resume:
         raise EvoacError("--overwrite and --resume exclude each other; pick one")
-    record = config_record(trainer.run, trainer.algo_config)
+    record = rundir.config_record(trainer.run, trainer.algo_config)
     if out is None:
         return _execute(trainer, None, record, progress, start)
     out = Path(out)
-    if resume and existing_run_files(out):
-        with lock_run_dir(out, "--out"):
-            status = inspect_run(out, label="--out")
-            if config_digest(status.record) != config_digest(record):
+    if resume and rundir.existing_run_files(out):
+        with rundir.lock_run_dir(out, "--out"):
+            status = rundir.inspect_run(out, label="--out")
+            if rundir.config_digest(status.record) != rundir.config_digest(record):
                 raise EvoacError(
                     f"--out {str(out)!r} holds a run with other settings; use --overwrite to "
                     "replace it or another --out"
@@ -88,13 +74,13 @@ def run_trainer(
             if status.finished:
                 return status.summary
             return _execute(trainer, out, status.record, progress, start, from_checkpoint=True)
-    check_out_dir(out, overwrite)
-    prepare_out_dir(out)
-    with lock_run_dir(out, "--out"):
-        for name in existing_run_files(out):  # --overwrite: the old run's files, only those
+    rundir.check_out_dir(out, overwrite)
+    rundir.prepare_out_dir(out)
+    with rundir.lock_run_dir(out, "--out"):
+        for name in rundir.existing_run_files(out):  # --overwrite: the old run's files, only those
             (out / name).unlink(missing_ok=True)
-        remove_stale_temps(out)
-        atomic_write(out / "config.json", json.dumps(record, indent=2))
+        rundir.remove_stale_temps(out)
+        rundir.atomic_write(out / "config.json", json.dumps(record, indent=2))
         return _execute(trainer, out, record, progress, start)
 
 
@@ -105,11 +91,13 @@ def resume(out: Path, progress: Any = True) -> dict:
     uninterrupted run, however often and wherever it was stopped.
     """
     start = time.perf_counter()
-    status = inspect_run(Path(out))
+    status = rundir.inspect_run(Path(out))
     if status.finished:
         return status.summary
-    with lock_run_dir(status.out, "--resume"):
-        status = inspect_run(status.out)  # again, under the lock: it may have ended meanwhile
+    with rundir.lock_run_dir(status.out, "--resume"):
+        status = rundir.inspect_run(
+            status.out
+        )  # again, under the lock: it may have ended meanwhile
         if status.finished:
             return status.summary
         trainer = Trainer(status.run, status.algo_config)
@@ -125,18 +113,18 @@ def _execute(
     from_checkpoint: bool = False,
 ) -> dict:
     """Run the chunks from the checkpoint in `out` (if `from_checkpoint`) or from the start."""
-    digest = config_digest(record)
+    digest = rundir.config_digest(record)
     history, carries, next_block = History(), None, 0
     elapsed_before, compile_s, resumes = 0.0, 0.0, 0
     if from_checkpoint:
-        checkpoint = load_checkpoint(out, trainer, digest)
+        checkpoint = rundir.load_checkpoint(out, trainer, digest)
         resumes = 1
         if checkpoint is not None:
             carries, history = trainer.place(checkpoint.carries), checkpoint.history
             next_block = checkpoint.next_block
             elapsed_before, compile_s = checkpoint.elapsed_s, checkpoint.compile_s
             resumes = checkpoint.resumes + 1
-        remove_stale_temps(out)
+        rundir.remove_stale_temps(out)
 
     def pending() -> bool:
         return next_block < trainer.total_blocks and bool(trainer.training_on_host(carries).any())
@@ -156,7 +144,7 @@ def _execute(
                 trainer.seeds, out_chunk, trainer.spec.threshold, trainer.episode_sources
             )
             if out is not None:
-                save_checkpoint(
+                rundir.save_checkpoint(
                     out, trainer, snapshot, history, block, digest, elapsed, compile_s, resumes
                 )
             if snapshot is not None:
@@ -173,7 +161,7 @@ def _execute(
                 record(*finished)
             snapshot = None
             if out is not None or bar.enabled:
-                snapshot = jax.tree.map(lambda x: np.array(to_host(x)), carries)
+                snapshot = jax.tree.map(lambda x: np.array(rundir.to_host(x)), carries)
             elapsed = elapsed_before + time.perf_counter() - start
             finished = (out_chunk, snapshot, next_block, elapsed)
         if finished is not None:
@@ -182,5 +170,5 @@ def _execute(
     summary = build_summary(trainer, carries, history, wall, compile_s)
     summary["resumes"] = resumes
     if out is not None:
-        save_results(out, trainer, carries, history, summary)
+        rundir.save_results(out, trainer, carries, history, summary)
     return summary
