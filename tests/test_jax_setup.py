@@ -185,3 +185,19 @@ def test_unrolled_threefry_gives_the_same_random_bits():
     for name, before in result["before"].items():
         for draw, values in before.items():
             np.testing.assert_array_equal(result["after"][name][draw], values, err_msg=draw)
+
+
+TRAIN = (
+    "from evoac.runner import RunConfig, train\n"
+    "run = RunConfig(algo='a2c', num_seeds=2, max_episodes=2, eval_every=2, eval_episodes=1)\n"
+    "train(run, progress=False)"
+)
+
+
+@pytest.mark.skipif(cpu_device_count() < 2, reason="needs a process that may use 2 cores")
+def test_training_on_one_cpu_device_of_several_cores_says_how_to_use_them():
+    unset = report("import evoac\n" + TRAIN)
+    assert unset["devices"] == 1
+    assert len(unset["warnings"]) == 1 and "call evoac.configure_jax()" in unset["warnings"][0]
+    configured = report("import evoac\nevoac.configure_jax()\n" + TRAIN)
+    assert configured["devices"] > 1 and configured["warnings"] == []

@@ -103,8 +103,32 @@ def configure_jax(cpu_devices: int | None = None) -> None:
     _unroll_threefry_on_cpu()
 
 
+def unsplit_cpu_hint() -> str | None:
+    """A one-line hint where JAX runs on one CPU device though this process may use more
+    cores and nothing chose that count (`configure_jax` was not called before JAX started);
+    else None. Imports jax."""
+    import jax
+
+    if jax.default_backend() != "cpu" or len(jax.devices()) > 1:
+        return None
+    if DEVICE_COUNT_FLAG in os.environ.get("XLA_FLAGS", "") or _flags_disabled():
+        return None
+    cores = cpu_device_count()
+    if cores < 2:
+        return None
+    return (
+        f"evoac: training on 1 CPU device though this process may use {cores} cores; call "
+        f"evoac.configure_jax() before importing jax to split the seeds over {cores} devices "
+        "(the evoac command does)"
+    )
+
+
+def _flags_disabled() -> bool:
+    return os.environ.get(DISABLE_ENV, "").strip().lower() in ("0", "off", "false", "no")
+
+
 def _set_xla_flags(cpu_devices: int | None) -> None:
-    if os.environ.get(DISABLE_ENV, "").strip().lower() in ("0", "off", "false", "no"):
+    if _flags_disabled():
         return
     current = os.environ.get("XLA_FLAGS", "")
     wanted = xla_flags(current, cpu_devices, speed=_jaxlib_tested())

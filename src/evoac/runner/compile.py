@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import os
 import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -23,6 +25,7 @@ import jax.numpy as jnp
 from evoac.algorithm import Algorithm, missing_members
 from evoac.config import validate
 from evoac.envs import EvoacError, make_env
+from evoac.jax_setup import unsplit_cpu_hint
 from evoac.registry import get_entry
 from evoac.runner.plan import Plan, RunConfig, check_seeds
 from evoac.runner.program import Program, SeedCarry
@@ -73,6 +76,14 @@ def enable_compilation_cache() -> str | None:
     return path
 
 
+@functools.cache
+def _hint_unsplit_cpu() -> None:
+    """Warn once per process where the seeds could use more CPU devices than JAX has."""
+    hint = unsplit_cpu_hint()
+    if hint:
+        warnings.warn(hint, stacklevel=4)
+
+
 def _plan_attribute(name: str) -> property:
     return property(lambda self: getattr(self.plan, name), doc=f"`Plan.{name}` of this run.")
 
@@ -82,6 +93,7 @@ class Trainer(Program):
 
     def __init__(self, run: RunConfig, algo_config: Any):
         enable_compilation_cache()  # before the first compilation of this process, if it can
+        _hint_unsplit_cpu()
         validate(run)
         self.algo_config = algo_config
         self.entry = get_entry(run.algo)
