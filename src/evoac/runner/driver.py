@@ -130,12 +130,14 @@ def _execute(
         return next_block < trainer.total_blocks and bool(trainer.training_on_host(carries).any())
 
     compiled = None
-    if carries is None:
-        carries, compiled, compile_s = trainer.start()
-    elif pending():
-        compiled, seconds = trainer.compile(carries)
-        compile_s += seconds
-    with RunProgress(progress, trainer) as bar:
+    with RunProgress(progress, trainer) as bar:  # from here: compiling shows, and is timed
+        if carries is None:
+            carries, compiled, compile_s = trainer.start()
+        elif pending():
+            compiled, seconds = trainer.compile(carries)
+            compile_s += seconds
+        if compiled is not None:
+            bar.compiled(carries)
         if len(history):
             bar.update(trainer, carries, history)
 
