@@ -30,7 +30,8 @@ class RunProgress:
 
     `enabled` may be a running `rich.progress.Progress` (from `make_progress`), to which this
     run adds its own task (how `reproduce` shows one bar per algorithm under the bar of the
-    whole experiment); without a terminal the run writes its own lines instead.
+    whole experiment); without a terminal that display draws nothing and the run writes its
+    own lines too.
     """
 
     def __init__(self, enabled: Any, trainer: Trainer):
@@ -43,39 +44,37 @@ class RunProgress:
         self.label = f"{trainer.run.algo} {trainer.run.env_id}"
         console = self.shared.console if self.shared is not None else None
         self.as_lines = self.enabled and not interactive(console)
+        self.progress: Any = None  # the rich display this run has a task in, if any
         self.started = self.training_since = self.last_line_at = time.perf_counter()
         self.done_before = 0  # done when training started (a resumed run starts partway)
         self.done, self.stats, self.last_line_fraction = 0, "compiling", 0.0
 
     def __enter__(self) -> RunProgress:
         self.started = self.last_line_at = time.perf_counter()
-        if not self.enabled:
-            return self
         if self.as_lines:
             unit = "steps" if self.in_steps else "episodes"
             seeds = self.trainer.run.num_seeds
             self._line(f"compiling ({seeds} seeds x {self.budget:,} training {unit})")
-            return self
         if self.shared is not None:
             self.progress = self.shared
-        else:
+        elif self.enabled and not self.as_lines:
             self.progress = make_progress()
             self.progress.start()
-        self.task = self.progress.add_task(
-            self.label, total=self.total, stats="compiling ...", eta="-"
-        )
+        if self.progress is not None:
+            self.task = self.progress.add_task(
+                self.label, total=self.total, stats="compiling ...", eta="-"
+            )
         return self
 
     def compiled(self, carries: SeedCarry) -> None:
         """The program is ready and training starts from `carries`: the ETA counts from here."""
         self.training_since = time.perf_counter()
         self.done = self.done_before = self._done(carries)
-        if not self.enabled:
-            return
-        compile_s = self.training_since - self.started
         if self.as_lines:
-            self._line(f"training (compiling took {compile_s:.1f} s)")
-        else:
+            seconds = self.training_since - self.started
+            took = f"compiling took {seconds:.1f} s" if seconds >= 0.05 else "compiled before"
+            self._line(f"training ({took})")
+        if self.progress is not None:
             self.progress.update(self.task, completed=self.done, stats="training")
 
     def update(self, trainer: Trainer, carries: SeedCarry, history: History) -> None:
@@ -104,7 +103,7 @@ class RunProgress:
                 or now - self.last_line_at >= LINE_EVERY_S
             ):
                 self._progress_line()
-        else:
+        if self.progress is not None:
             self.progress.update(self.task, completed=self.done, stats=self.stats, eta=self.eta())
 
     def eta(self) -> str:
@@ -134,7 +133,7 @@ class RunProgress:
     def __exit__(self, *exc: Any) -> bool:
         if self.as_lines and exc[0] is None and self.last_line_fraction < 1.0 and self.done:
             self._progress_line()  # the state at the end, whatever the cadence left out
-        elif self.enabled and not self.as_lines and self.shared is None:
+        if self.progress is not None and self.shared is None:
             self.progress.stop()
         return False
 
