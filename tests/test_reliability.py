@@ -136,7 +136,7 @@ def test_sigkill_at_any_point_then_resume_gives_the_uninterrupted_results(tmp_pa
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130
     assert err.strip().splitlines()[-1] == (
-        "interrupted; continue training with evoac train --resume DIR"
+        f"interrupted; continue training with evoac train --resume {run}"
     )
     resumed_from.append(inspect_run(run).next_block)
 

@@ -6,6 +6,7 @@ devices, XLA flags), then builds the commands, whose modules start JAX's backend
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import inspect
@@ -41,6 +42,7 @@ def build_app() -> typer.Typer:
         rich_markup_mode=None,
         help="evoac: hybrid evolution strategies + actor-critic RL in JAX.",
     )
+    app.callback()(_version_option)
     app.command(epilog=_config_fields_help(), context_settings={"max_content_width": 110})(
         _with_run_options(train)
     )
@@ -50,6 +52,25 @@ def build_app() -> typer.Typer:
     app.command("eval")(eval_run)
     app.command()(render)
     return app
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        import evoac
+
+        print(f"evoac {evoac.__version__}")
+        raise typer.Exit()
+
+
+def _version_option(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_print_version, is_eager=True, help="print the version and exit"
+        ),
+    ] = False,
+) -> None:
+    """Options before the command: `evoac --version`."""
 
 
 def _config_fields_help() -> str:
@@ -181,10 +202,27 @@ def train(
         run["max_episodes"] = 0 if run["max_steps"] else entry.default_max_episodes
     if out is None:
         out = Path("runs") / f"{algo}-{run['env_id']}-{datetime.now():%Y%m%d-%H%M%S}"
-    summary = run_training(
-        RunConfig(algo=algo, **run), config, out=out, progress=not quiet, overwrite=overwrite
-    )
+    with _resume_hint_on_ctrl_c(out):
+        summary = run_training(
+            RunConfig(algo=algo, **run), config, out=out, progress=not quiet, overwrite=overwrite
+        )
     _print_summary(summary, out)
+
+
+@contextlib.contextmanager
+def _resume_hint_on_ctrl_c(run_dir: Path) -> typing.Iterator[None]:
+    """Ctrl-C ends the process (exit 130) with how to continue the run in `run_dir`."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        if (run_dir / "config.json").is_file():
+            print(
+                f"interrupted; continue training with evoac train --resume {run_dir}",
+                file=sys.stderr,
+            )
+        else:
+            print("interrupted before the run started; nothing was written", file=sys.stderr)
+        sys.exit(130)
 
 
 def _resume(ctx: typer.Context, run_dir: Path, quiet: bool) -> None:
@@ -226,28 +264,20 @@ def _resume(ctx: typer.Context, run_dir: Path, quiet: bool) -> None:
             "differ in the last digits from an uninterrupted run",
             file=sys.stderr,
         )
-    summary = resume_run(run_dir, progress=not quiet)
+    with _resume_hint_on_ctrl_c(run_dir):
+        summary = resume_run(run_dir, progress=not quiet)
     _print_summary(summary, run_dir)
 
 
 def _print_summary(summary: dict, out: Path) -> None:
     agg = summary["aggregate"]
-    fh, sv = agg["first_hit_episodes"], agg["solved_episodes"]
-
-    def fmt(d: dict) -> str:
-        if d["mean"] is None:
-            return "never"
-        lo, hi = d["ci95"]
-        ci = f" [{lo:.0f}, {hi:.0f}]" if lo is not None else ""
-        return f"{d['mean']:.1f}{ci}"
-
     n = len(summary["seeds"])
     print(
         f"{summary['algo']} on {summary['env']}, {n} seeds: "
-        f"first hit {fmt(fh)} episodes ({agg['first_hit_rate']:.0%} of seeds), "
-        f"solved {fmt(sv)} episodes ({agg['solved_rate']:.0%}); "
-        f"{summary['wall_time_s']:.1f} s wall, {summary['steps_per_s']:.0f} env steps/s"
+        f"{_reached('first hit', agg['first_hit_episodes'], n)}; "
+        f"{_reached('solved', agg['solved_episodes'], n)}"
     )
+    print(_time_and_rates(summary))
     diverged = [p for p in summary["per_seed"] if p["status"] == "diverged"]
     if diverged:
         shown = ", ".join(
@@ -260,6 +290,41 @@ def _print_summary(summary: dict, out: Path) -> None:
             f"last finite parameters{others}"
         )
     print(f"results: {out}")
+
+
+def _reached(what: str, episodes: dict, num_seeds: int) -> str:
+    """`what: K of N seeds, mean E episodes [95% CI lo, hi]` over the seeds that got there."""
+    if not episodes["n"]:
+        return f"{what}: none of {num_seeds} seeds within the budget"
+    lo, hi = episodes["ci95"]
+    ci = f" [95% CI {lo:.0f}, {hi:.0f}]" if lo is not None else ""
+    return (
+        f"{what}: {episodes['n']} of {num_seeds} seeds, "
+        f"mean {episodes['mean']:.1f} training episodes{ci}"
+    )
+
+
+def _time_and_rates(summary: dict) -> str:
+    """Wall and compile time, and the rate of training steps with and without compiling, as
+    benchmarks/README.md defines steady steps/s (wall time minus compile time)."""
+    wall, compile_s = summary["wall_time_s"], summary["compile_time_s"]
+    line = f"{wall:.1f} s wall, {compile_s:.1f} s of it compiling"
+    steps = summary.get("train_steps_total")
+    if steps is None:  # a summary.json from before it was recorded
+        return f"{line}; {_rate(summary['steps_per_s'])} env steps/s steady (compile excluded)"
+    return (
+        f"{line}; {steps:,} training env steps over all {len(summary['seeds'])} seeds: "
+        f"{_rate(summary['steps_per_s'])} steps/s steady (compile excluded), "
+        f"{_rate(steps / max(wall, 1e-9))} steps/s over the whole wall time"
+    )
+
+
+def _rate(per_s: float) -> str:
+    if per_s >= 1e6:
+        return f"{per_s / 1e6:.2f}M"
+    if per_s >= 1e4:
+        return f"{per_s / 1e3:.1f}k"
+    return f"{per_s:,.0f}"
 
 
 def reproduce(
@@ -366,22 +431,39 @@ def list_all() -> None:
     from evoac.registry import ALGORITHMS
     from evoac.strategies import STRATEGY_DESCRIPTIONS
 
-    print("algorithms:")
-    for name, entry in ALGORITHMS.items():
-        print(f"  {name:<14} {entry.description}")
-    print("environments:")
-    for env_id, spec in ENV_SPECS.items():
-        print(
-            f"  {env_id:<25} {spec.description}; horizon {spec.horizon}, first-hit threshold "
-            f"{spec.threshold:g}, solve score {spec.solve_score:g}"
-        )
-    print("presets:")
-    for name, entry in ALGORITHMS.items():
-        for preset in entry.presets:
-            print(f"  {name} --preset {preset:<10} {entry.preset_descriptions.get(preset, '')}")
-    print(f"strategies (--strategy NAME, for {', '.join(_strategy_algorithms())}):")
-    for name, text in STRATEGY_DESCRIPTIONS.items():
-        print(f"  {name:<20} {text}")
+    entries = ALGORITHMS.items()
+    _print_table("algorithms:", [(name, entry.description) for name, entry in entries])
+    _print_table(
+        "environments:",
+        [
+            (
+                env_id,
+                f"{spec.description}; horizon {spec.horizon}, first-hit threshold "
+                f"{spec.threshold:g}, solve score {spec.solve_score:g}",
+            )
+            for env_id, spec in ENV_SPECS.items()
+        ],
+    )
+    _print_table(
+        "presets:",
+        [
+            (f"{name} --preset {preset}", entry.preset_descriptions.get(preset, ""))
+            for name, entry in entries
+            for preset in entry.presets
+        ],
+    )
+    _print_table(
+        f"strategies (--strategy NAME, for {', '.join(_strategy_algorithms())}):",
+        list(STRATEGY_DESCRIPTIONS.items()),
+    )
+
+
+def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
+    """`title`, then `name  text` rows with the names padded to the longest one."""
+    print(title)
+    width = max((len(name) for name, _ in rows), default=0)
+    for name, text in rows:
+        print(f"  {name:<{width}}  {text}".rstrip())
 
 
 def eval_run(
@@ -413,7 +495,8 @@ def render(
 ) -> None:
     """Record one episode of a trained policy in Gymnasium (rgb_array) as a GIF.
 
-    Needs the `render` extra: pip install 'evoac[render]'.
+    Needs pygame and pillow, the `render` extra: pip install 'evoac[render]' (in a clone:
+    pip install -e '.[render]').
     """
     from evoac.interop import render_episode
 
@@ -470,8 +553,8 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(130)
     # Without standalone mode, typer returns exit codes (Ctrl-C: 130) instead of exiting.
     if isinstance(code, int) and not isinstance(code, bool) and code:
-        if code == 130:
-            print("interrupted; continue training with evoac train --resume DIR", file=sys.stderr)
+        if code == 130:  # `train` exits itself, naming its run directory
+            print("interrupted", file=sys.stderr)
         sys.exit(code)
 
 

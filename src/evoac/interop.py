@@ -25,6 +25,8 @@ from evoac.runner import atomic_write
 
 BACKENDS = ("gymnasium", "gymnax")
 EVAL_FILE = "eval.json"
+RENDER_EXTRA = "pip install 'evoac[render]' (in a clone: pip install -e '.[render]')"
+"""How to install what rendering needs; the README says the same."""
 
 
 def make_gymnasium_env(env_id: str, render_mode: str | None = None) -> Any:
@@ -189,8 +191,8 @@ def format_evaluation(result: dict, max_seed_lines: int = 20) -> str:
     for row in result["per_seed"][:max_seed_lines]:
         status = f" ({row['status']} in training)" if row.get("status") else ""
         lines.append(
-            f"  seed {row['seed']:>4}: mean {row['mean_return']:8.2f}  "
-            f"[{row['min_return']:g}, {row['max_return']:g}]{status}"
+            f"  seed {row['seed']:>4}: mean {row['mean_return']:8.2f}, "
+            f"min {row['min_return']:g}, max {row['max_return']:g}{status}"
         )
     if len(result["per_seed"]) > max_seed_lines:
         lines.append(f"  ... {len(result['per_seed']) - max_seed_lines} more seeds in eval.json")
@@ -225,7 +227,7 @@ def render_episode(
     try:
         from PIL import Image
     except ImportError:
-        raise EvoacError("rendering needs pillow: pip install 'evoac[render]'") from None
+        raise EvoacError(f"rendering needs pillow: {RENDER_EXTRA}") from None
     # rgb_array needs no window or sound; without these SDL probes for both and complains.
     for name, value in (("SDL_VIDEODRIVER", "dummy"), ("SDL_AUDIODRIVER", "dummy")):
         os.environ.setdefault(name, value)
@@ -246,7 +248,7 @@ def render_episode(
             steps += 1
             done = terminated or truncated
     except gymnasium.error.DependencyNotInstalled:
-        raise EvoacError("rendering needs pygame: pip install 'evoac[render]'") from None
+        raise EvoacError(f"rendering needs pygame: {RENDER_EXTRA}") from None
     finally:
         env.close()
     images = [Image.fromarray(np.asarray(frame)) for frame in frames]
@@ -259,6 +261,10 @@ def render_episode(
         duration=max(1, round(1000 / fps)),
         loop=0,
     )
+    # Pillow merges identical consecutive frames (a pole at rest), so count what it wrote.
+    buffer.seek(0)
+    with Image.open(buffer) as written:
+        frames_written = written.n_frames
     try:
         atomic_write(out, buffer.getvalue())
     except OSError as err:
@@ -268,7 +274,7 @@ def render_episode(
         "seed": policy.seed,
         "return": total,
         "steps": steps,
-        "frames": len(frames),
+        "frames": frames_written,
         "path": out,
     }
 
