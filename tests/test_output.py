@@ -72,6 +72,14 @@ def test_version_prints_the_package_version(capsys):
     assert evoac.__version__ == importlib.metadata.version("evoac")
 
 
+def test_evoac_alone_prints_its_help_with_the_version_option(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main([])
+    assert exit_info.value.code == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("Usage: ") and "--version" in printed and "train" in printed
+
+
 def test_progress_without_a_terminal_is_plain_lines_on_stderr_compiling_first(readme_run):
     _, stdout, stderr = readme_run
     lines = stderr.splitlines()

@@ -538,7 +538,8 @@ def main(argv: list[str] | None = None) -> None:
     except EvoacError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
-    except click_errors.NoArgsIsHelpError:
+    except click_errors.NoArgsIsHelpError as err:  # plain `evoac`: the help, not silence
+        print(err.format_message())
         sys.exit(0)
     except click_errors.BadParameter as err:
         print(f"error: {_bad_parameter_message(err, argv)}", file=sys.stderr)
