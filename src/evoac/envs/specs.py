@@ -225,12 +225,161 @@ ENV_SPECS: dict[str, EnvSpec] = {
 }
 
 
-def register_env(spec: EnvSpec, *, replace: bool = False) -> EnvSpec:
-    """Add `spec` to `ENV_SPECS` under `spec.id` (an existing id only with `replace`)."""
-    if spec.id in ENV_SPECS and not replace:
-        raise EvoacError(f"environment {spec.id!r} is already registered")
+USER_ENV_SETTINGS = (
+    "solve_score",
+    "first_hit_threshold",
+    "horizon",
+    "description",
+    "confirm_episodes",
+    "gymnasium_id",
+)
+"""The keywords of `register_env` that a `package.module:make` env gives as attributes of
+`make` (`make.solve_score = 0.9`); `solve_score` is required."""
+
+
+def register_env(
+    env_id: str | EnvSpec,
+    make: EnvFactory | None = None,
+    *,
+    solve_score: float | None = None,
+    first_hit_threshold: float | None = None,
+    horizon: int | None = None,
+    description: str | None = None,
+    confirm_episodes: int = 0,
+    gymnasium_id: str | None = None,
+    replace: bool = False,
+) -> EnvSpec:
+    """Register a user's JAX environment under `env_id`, so that every algorithm trains on
+    it (`evoac.train(..., env=env_id)`, `evoac train ALGO --env ID`) and `evoac list` shows
+    it; return its spec.
+
+    `make()` returns `(env, env_params)` of any gymnax-interface `Environment` (`reset_env`,
+    `step_env`, `is_truncated`, the spaces; params with `max_steps_in_episode`). It is
+    called once here to read the action space (discrete: `Discrete(n)`; continuous: a `Box`)
+    and the observation size, and to trace one reset and step, so that a broken env fails
+    here in one line. `solve_score` is what the 100-episode evaluation mean must reach for
+    a seed to count as solved; `first_hit_threshold` (default: the solve score) what one
+    training episode must return to count as a hit; `horizon` (default: the params'
+    `max_steps_in_episode`) the time limit evoac applies; `gymnasium_id` a Gymnasium twin
+    for `evoac eval --backend gymnasium`, if one exists.
+
+    An `EnvSpec` may be given instead of `env_id` and `make` (no other keyword but
+    `replace`). An id already registered is refused unless `replace`, or unless it is the
+    same `make` with the same settings (re-running a notebook cell).
+    """
+    if isinstance(env_id, EnvSpec):
+        spec = env_id
+    else:
+        settings = {
+            "solve_score": solve_score,
+            "first_hit_threshold": first_hit_threshold,
+            "horizon": horizon,
+            "description": description,
+            "confirm_episodes": confirm_episodes,
+            "gymnasium_id": gymnasium_id,
+        }
+        spec = _user_env_spec(env_id, make, settings, f"register_env({env_id!r})")
+    known = ENV_SPECS.get(spec.id)
+    same = known is not None and known == spec and known.factory is spec.factory
+    if known is not None and not replace and not same:
+        raise EvoacError(
+            f"environment {spec.id!r} is already registered; pass replace=True to replace it"
+        )
+    if same and not replace:
+        return known
     ENV_SPECS[spec.id] = spec
     return spec
+
+
+def _user_env_spec(env_id: Any, make: Any, settings: dict, where: str) -> EnvSpec:
+    """The spec of a user's `make() -> (env, env_params)`, checked; errors start `where`."""
+    if not isinstance(env_id, str) or not env_id.strip() or env_id != env_id.strip():
+        raise EvoacError(f"{where}: the env id must be a non-empty string without spaces")
+    if not callable(make):
+        raise EvoacError(f"{where}: make must be a callable returning (env, env_params)")
+    solve_score = _number(settings["solve_score"], "solve_score", where, required=True)
+    threshold = _number(settings["first_hit_threshold"], "first_hit_threshold", where)
+    try:
+        built = make()
+    except Exception as err:  # the user's code: one line, naming it
+        raise EvoacError(f"{where}: make() raised {type(err).__name__}: {err}") from None
+    if not (isinstance(built, tuple) and len(built) == 2):
+        raise EvoacError(f"{where}: make() must return (env, env_params), not {built!r:.60}")
+    env, params = built
+    missing = [
+        name
+        for name in ("reset_env", "step_env", "is_truncated", "observation_space", "action_space")
+        if not callable(getattr(env, name, None))
+    ]
+    if missing:
+        raise EvoacError(
+            f"{where}: the env lacks {', '.join(missing)}; expected a gymnax Environment"
+        )
+    if not hasattr(params, "max_steps_in_episode") or not hasattr(params, "replace"):
+        raise EvoacError(
+            f"{where}: env_params must be gymnax EnvParams (a flax struct with "
+            "max_steps_in_episode)"
+        )
+    horizon = settings["horizon"]
+    horizon = int(params.max_steps_in_episode) if horizon is None else horizon
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise EvoacError(f"{where}: horizon={horizon!r} is out of range; expected an int >= 1")
+    confirm = settings["confirm_episodes"]
+    if isinstance(confirm, bool) or not isinstance(confirm, int) or confirm < 0:
+        raise EvoacError(
+            f"{where}: confirm_episodes={confirm!r} is out of range; expected an int >= 0"
+        )
+    try:
+        obs_shape = tuple(env.observation_space(params).shape)
+        space = env.action_space(params)
+        continuous = is_continuous(space)
+        actions = int(math.prod(space.shape)) if continuous else int(space.n)
+        key = jax.random.PRNGKey(0)
+        obs, state = jax.eval_shape(env.reset_env, key, params)
+        action = jnp.zeros(space.shape, jnp.float32) if continuous else jnp.int32(0)
+        jax.eval_shape(env.step_env, key, state, action, params)
+    except Exception as err:  # the user's env: one line, naming it
+        raise EvoacError(
+            f"{where}: the env's spaces, reset_env or step_env failed: "
+            f"{type(err).__name__}: {err}".splitlines()[0]
+        ) from None
+    if len(obs_shape) != 1 or tuple(obs.shape) != obs_shape:
+        raise EvoacError(
+            f"{where}: observations must be flat vectors matching observation_space; "
+            f"the space has shape {obs_shape}, reset_env gives {tuple(obs.shape)}"
+        )
+    gymnasium_id = settings["gymnasium_id"]
+    if gymnasium_id is not None and not isinstance(gymnasium_id, str):
+        raise EvoacError(f"{where}: gymnasium_id must be a string or None")
+    return EnvSpec(
+        id=env_id,
+        gymnax_id=None,
+        horizon=horizon,
+        threshold=solve_score if threshold is None else threshold,
+        solve_score=solve_score,
+        description=settings["description"] or f"{type(env).__name__}, a user's JAX env",
+        confirm_episodes=confirm,
+        action_space="continuous" if continuous else "discrete",
+        num_actions=None if continuous else actions,
+        action_dims=actions if continuous else None,
+        gymnasium_id=gymnasium_id,
+        factory=make,
+    )
+
+
+def _number(value: Any, name: str, where: str, required: bool = False) -> float | None:
+    if value is None and not required:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        given = "missing" if value is None else f"{value!r} is not a finite number"
+        raise EvoacError(f"{where}: {name} {given}; give the {_MEANING[name]}")
+    return float(value)
+
+
+_MEANING = {
+    "solve_score": "evaluation mean that counts as solved, e.g. solve_score=195",
+    "first_hit_threshold": "training-episode return that counts as a first hit",
+}
 
 
 def gymnasium_twins() -> list[EnvSpec]:
@@ -239,10 +388,51 @@ def gymnasium_twins() -> list[EnvSpec]:
 
 
 def get_env_spec(env_id: str) -> EnvSpec:
-    """Return the spec of `env_id`, or raise a one-line EvoacError listing the valid ids."""
-    if env_id not in ENV_SPECS:
-        raise EvoacError(f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_SPECS)}")
-    return ENV_SPECS[env_id]
+    """The spec of `env_id`: every `--env` is resolved here.
+
+    A registered id; else `package.module:make`, whose module is imported and whose `make`
+    is registered under that id on first use (its `USER_ENV_SETTINGS` read from attributes
+    of `make`); else a one-line EvoacError listing the valid ids.
+    """
+    spec = ENV_SPECS.get(env_id)
+    if spec is None and isinstance(env_id, str) and ":" in env_id:
+        spec = _register_from_module(env_id)
+    if spec is None:
+        raise EvoacError(
+            f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_SPECS)}, or "
+            "package.module:make for your own JAX env"
+        )
+    return spec
+
+
+def _register_from_module(env_id: str) -> EnvSpec:
+    """Import `package.module`, take its `make`, register it as `env_id`."""
+    where = f"--env {env_id!r}"
+    module_name, _, attribute = env_id.partition(":")
+    if not module_name or not attribute.isidentifier():
+        raise EvoacError(f"{where} is not of the form package.module:make")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        raise EvoacError(
+            f"{where}: no module {err.name!r}; is the directory holding it on PYTHONPATH?"
+        ) from None
+    except Exception as err:  # the user's code: one line, naming it
+        raise EvoacError(
+            f"{where}: importing {module_name} raised {type(err).__name__}: {err}"
+        ) from None
+    make = getattr(module, attribute, None)
+    if make is None:
+        raise EvoacError(f"{where}: module {module_name} has no {attribute!r}")
+    if getattr(make, "solve_score", None) is None:
+        raise EvoacError(
+            f"{where}: set {attribute}.solve_score (the evaluation mean that counts as "
+            f"solved) in {module_name}, or register the env with evoac.register_env"
+        )
+    settings = {name: getattr(make, name, None) for name in USER_ENV_SETTINGS}
+    settings["confirm_episodes"] = settings["confirm_episodes"] or 0
+    settings["description"] = settings["description"] or f"{env_id}, a user's JAX env"
+    return register_env(_user_env_spec(env_id, make, settings, where))
 
 
 def make_env(env_id: str) -> tuple[Any, Any, EnvSpec]:
