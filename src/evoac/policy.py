@@ -37,7 +37,8 @@ PARAMS_FILE = "policy_params.msgpack"
 class TrainedRun:
     """A finished run directory: settings, rebuilt algorithm and the seeds' final actors."""
 
-    path: Path
+    path: Path | None
+    """Its directory; None for a run kept in memory (`evoac.train(..., out=None)`)."""
     run: RunConfig
     algo_config: Any
     algorithm: Any
@@ -57,8 +58,9 @@ class TrainedRun:
         if seed is None:
             return 0
         if seed not in self.seeds:
+            where = "" if self.path is None else f" {str(self.path)!r}"
             raise EvoacError(
-                f"seed {seed} is not in the run {str(self.path)!r}; "
+                f"seed {seed} is not in the run{where}; "
                 f"expected one of {self.seeds[0]}..{self.seeds[-1]}"
             )
         return self.seeds.index(seed)
@@ -113,12 +115,31 @@ def load_run(run_dir: str | Path) -> TrainedRun:
             f"{where} has no {PARAMS_FILE}: the run has not finished; "
             f"continue it with `evoac train --resume {path}`"
         )
+    summary = None
+    if (path / "summary.json").exists():
+        try:
+            summary = json.loads((path / "summary.json").read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            summary = None
+    return trained_run(run, algo_config, params_path.read_bytes(), summary, path)
+
+
+def trained_run(
+    run: RunConfig,
+    algo_config: Any,
+    params_bytes: bytes,
+    summary: dict | None = None,
+    path: Path | None = None,
+) -> TrainedRun:
+    """A run's final actors from its settings and the contents of its policy_params.msgpack
+    (`path`: its directory, None for a run kept in memory)."""
+    where = "the run" if path is None else f"run directory {str(path)!r}"
     env, env_params, spec = make_env(run.env_id)
     algorithm = get_entry(run.algo).build(algo_config, env, env_params, spec.horizon)
     obs_dim, num_actions = env_dims(env, env_params)
     template = jax.eval_shape(algorithm.actor.init, jax.random.PRNGKey(0), jnp.zeros((obs_dim,)))
     try:
-        restored = serialization.msgpack_restore(params_path.read_bytes())
+        restored = serialization.msgpack_restore(params_bytes)
     except Exception as err:  # msgpack raises several unrelated types on bad input
         raise EvoacError(f"{where}: {PARAMS_FILE} is corrupt ({type(err).__name__})") from None
     expected = jax.tree.structure(template)
@@ -127,12 +148,6 @@ def load_run(run_dir: str | Path) -> TrainedRun:
     for leaf, spec_leaf in zip(jax.tree.leaves(restored), jax.tree.leaves(template), strict=True):
         if not isinstance(leaf, np.ndarray) or leaf.shape != (run.num_seeds, *spec_leaf.shape):
             raise EvoacError(f"{where}: {PARAMS_FILE} does not match the actor in config.json")
-    summary = None
-    if (path / "summary.json").exists():
-        try:
-            summary = json.loads((path / "summary.json").read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-            summary = None
     return TrainedRun(
         path, run, algo_config, algorithm, spec, obs_dim, num_actions, restored, summary
     )

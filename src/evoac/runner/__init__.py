@@ -42,7 +42,7 @@ from evoac.runner.compile import (
     compile_ahead,
     enable_compilation_cache,
 )
-from evoac.runner.driver import resume, run_trainer, train
+from evoac.runner.driver import resume, run_trainer, train, train_in_memory
 from evoac.runner.history import CURVE_COLUMNS, ROW_COLUMNS, History, curves_csv, empty_columns
 from evoac.runner.plan import (
     EVAL_GROUP_EPISODES,
@@ -65,6 +65,7 @@ from evoac.runner.rundir import (
     RunStatus,
     atomic_write,
     check_out_dir,
+    checkpoint_bytes,
     config_digest,
     config_record,
     existing_run_files,
@@ -74,8 +75,10 @@ from evoac.runner.rundir import (
     prepare_out_dir,
     read_run_config,
     remove_stale_temps,
+    result_files,
     save_checkpoint,
     save_results,
+    settings_of_record,
     to_host,
     versions,
 )
@@ -104,6 +107,7 @@ __all__ = [
     "build_summary",
     "check_out_dir",
     "check_seeds",
+    "checkpoint_bytes",
     "compile_ahead",
     "config_digest",
     "config_record",
@@ -118,14 +122,17 @@ __all__ = [
     "prepare_out_dir",
     "read_run_config",
     "remove_stale_temps",
+    "result_files",
     "resume",
     "run_trainer",
     "save_checkpoint",
     "save_results",
     "seed_group_size",
+    "settings_of_record",
     "split_devices",
     "step_bounds",
     "to_host",
     "train",
+    "train_in_memory",
     "versions",
 ]

@@ -1,4 +1,5 @@
-"""Running a trainer from start (or checkpoint) to results: `train`, `run_trainer`, `resume`."""
+"""Running a trainer from start (or checkpoint) to results: `train`, `run_trainer`, `resume`,
+and `train_in_memory` (no run directory)."""
 
 from __future__ import annotations
 
@@ -39,11 +40,28 @@ def train(
     Everything is validated before anything is written.
     """
     start = time.perf_counter()
+    trainer = _trainer(run, algo_config)
+    return run_trainer(trainer, out, progress, overwrite=overwrite, resume=resume, start=start)
+
+
+def _trainer(run: RunConfig, algo_config: Any | None) -> Trainer:
     if algo_config is None:
         algo_config = build_config(run.algo, run.preset)
-    validate(algo_config)
-    trainer = Trainer(run, algo_config)
-    return run_trainer(trainer, out, progress, overwrite=overwrite, resume=resume, start=start)
+    return Trainer(run, validate(algo_config))
+
+
+def train_in_memory(
+    run: RunConfig, algo_config: Any | None = None, progress: Any = True
+) -> dict[str, bytes | str]:
+    """`train` with no run directory: the files a run directory would hold when finished
+    (config.json, checkpoint.msgpack, policy_params.msgpack, curves.csv, summary.json, in the
+    order they are written), kept in memory. Nothing is written."""
+    start = time.perf_counter()
+    trainer = _trainer(run, algo_config)
+    record = rundir.config_record(trainer.run, trainer.algo_config)
+    files: dict[str, bytes | str] = {"config.json": json.dumps(record, indent=2)}
+    _execute(trainer, None, record, progress, start, files=files)
+    return files
 
 
 def run_trainer(
@@ -111,8 +129,10 @@ def _execute(
     progress: Any,
     start: float,
     from_checkpoint: bool = False,
+    files: dict[str, bytes | str] | None = None,
 ) -> dict:
-    """Run the chunks from the checkpoint in `out` (if `from_checkpoint`) or from the start."""
+    """Run the chunks from the checkpoint in `out` (if `from_checkpoint`) or from the start;
+    with `files`, put there what a run directory would hold at the end (`train_in_memory`)."""
     digest = rundir.config_digest(record)
     history, carries, next_block = History(), None, 0
     elapsed_before, compile_s, resumes = 0.0, 0.0, 0
@@ -167,8 +187,15 @@ def _execute(
         if finished is not None:
             record(*finished)
     wall = elapsed_before + time.perf_counter() - start
+    if files is not None:  # the last checkpoint, as a run directory keeps it (before the solves)
+        host = jax.tree.map(lambda x: np.array(rundir.to_host(x)), carries)
+        files[rundir.CHECKPOINT_FILE] = rundir.checkpoint_bytes(
+            trainer, host, history, next_block, digest, wall, compile_s, resumes
+        )
     summary = build_summary(trainer, carries, history, wall, compile_s)
     summary["resumes"] = resumes
     if out is not None:
         rundir.save_results(out, trainer, carries, history, summary)
+    if files is not None:
+        files.update(rundir.result_files(trainer, carries, history, summary))
     return summary

@@ -197,6 +197,11 @@ def read_run_config(out: Path, label: str = "--resume") -> tuple[dict, RunConfig
         record = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise EvoacError(f"{where}: config.json is corrupt ({err})") from None
+    return (record, *settings_of_record(record, where))
+
+
+def settings_of_record(record: Any, where: str) -> tuple[RunConfig, Any]:
+    """`(run, algo_config)` of a config.json's contents; one-line errors start with `where`."""
     if not isinstance(record, dict) or not isinstance(record.get("run"), dict):
         raise EvoacError(f"{where}: config.json is corrupt (no 'run' settings)")
     try:
@@ -204,7 +209,7 @@ def read_run_config(out: Path, label: str = "--resume") -> tuple[dict, RunConfig
         algo_config = from_dict(get_entry(run.algo).config_cls, record.get("algo_config"))
     except EvoacError as err:
         raise EvoacError(f"{where}: config.json is invalid: {err}") from None
-    return record, run, algo_config
+    return run, algo_config
 
 
 def _read_checkpoint(out: Path, label: str) -> dict | None:
@@ -276,6 +281,23 @@ def save_checkpoint(
     resumes: int,
 ) -> None:
     """Atomically write everything needed to continue the run from `next_block`."""
+    payload = checkpoint_bytes(
+        trainer, carries, history, next_block, digest, elapsed_s, compile_s, resumes
+    )
+    atomic_write(out / CHECKPOINT_FILE, payload)
+
+
+def checkpoint_bytes(
+    trainer: Trainer,
+    carries: SeedCarry,
+    history: History,
+    next_block: int,
+    digest: str,
+    elapsed_s: float,
+    compile_s: float,
+    resumes: int,
+) -> bytes:
+    """The contents of checkpoint.msgpack (see `save_checkpoint`)."""
     leaves = jax.tree.leaves(carries)
     payload = {
         "format": CHECKPOINT_FORMAT,
@@ -290,7 +312,7 @@ def save_checkpoint(
         "history": json.dumps({name: getattr(history, name) for name in History.PER_SEED}),
         "history_columns": history.columns,
     }
-    atomic_write(out / CHECKPOINT_FILE, serialization.msgpack_serialize(payload))
+    return serialization.msgpack_serialize(payload)
 
 
 @dataclass
@@ -361,7 +383,18 @@ def save_results(
     out: Path, trainer: Trainer, carries: SeedCarry, history: History, summary: dict
 ) -> None:
     """Write the results of a finished run: policy_params.msgpack, curves.csv, summary.json."""
+    for name, data in result_files(trainer, carries, history, summary).items():
+        atomic_write(out / name, data)
+
+
+def result_files(
+    trainer: Trainer, carries: SeedCarry, history: History, summary: dict
+) -> dict[str, bytes | str]:
+    """The results files of a finished run and their contents, in the order they are written
+    (summary.json last: its presence marks a finished run)."""
     policy = jax.vmap(trainer.algorithm.policy_params)(carries.algo_state)
-    atomic_write(out / "policy_params.msgpack", serialization.to_bytes(jax.device_get(policy)))
-    atomic_write(out / "curves.csv", curves_csv(history, trainer.entry.generational))
-    atomic_write(out / "summary.json", json.dumps(summary, indent=2))
+    return {
+        "policy_params.msgpack": serialization.to_bytes(jax.device_get(policy)),
+        "curves.csv": curves_csv(history, trainer.entry.generational),
+        "summary.json": json.dumps(summary, indent=2),
+    }
