@@ -1,21 +1,36 @@
 """evoac: hybrid evolution strategies + actor-critic reinforcement learning in JAX.
 
-Importing evoac changes nothing global. `evoac.configure_jax()`, called before importing jax
-(the `evoac` command calls it), gives JAX one CPU device per core and evoac's XLA flags.
+    run = evoac.train("a2c", env="CartPole-v0", seeds=5, max_episodes=300)  # -> evoac.Run
+    run.summary, run.per_seed, run.curves, run.policy(seed=0), run.save("runs/a2c")
+    evoac.load_run("runs/a2c"); evoac.load_policy("runs/a2c", seed=0)
+    evoac.register_env("Corridor-v0", make, solve_score=0.9)  # your own gymnax env
+
+Importing evoac changes nothing global and loads no JAX until one of these is used.
+`evoac.configure_jax()`, called before importing jax (the `evoac` command calls it), gives
+JAX one CPU device per core and evoac's XLA flags.
 """
 
 from evoac.jax_setup import configure_jax
 
 __version__ = "0.1.0"
-__all__ = ["__version__", "configure_jax", "load_policy"]
+
+# Lazy, so that `import evoac` stays cheap (no JAX) until one of them is asked for.
+_LAZY = {
+    "EvoacError": "evoac.envs",
+    "Run": "evoac.api",
+    "load_policy": "evoac.policy",
+    "load_run": "evoac.api",
+    "register_env": "evoac.envs",
+    "train": "evoac.api",
+}
+__all__ = ["__version__", "configure_jax", *sorted(_LAZY)]
 
 
 def __getattr__(name: str) -> object:
-    # Lazy, so that `import evoac` stays cheap (no JAX) until a policy is asked for.
-    if name == "load_policy":
-        from evoac.policy import load_policy
+    if name in _LAZY:
+        import importlib
 
-        return load_policy
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'evoac' has no attribute {name!r}")
 
 

@@ -156,18 +156,17 @@ def train(
     The run checkpoints after every chunk; `evoac train --resume DIR` continues it after a
     crash or kill and ends with exactly the results of an uninterrupted run.
     """
+    from evoac.api import configure, train_configured
     from evoac.config import parse_set_args
     from evoac.envs import EvoacError
-    from evoac.registry import build_config, get_entry
-    from evoac.runner import RunConfig
-    from evoac.runner import train as run_training
+    from evoac.registry import get_entry
 
     if resume is not None:
         _resume(ctx, resume, quiet)
         return
     if algo is None:
         raise EvoacError("missing ALGO: name an algorithm (see `evoac list`) or give --resume DIR")
-    entry = get_entry(algo)
+    get_entry(algo)
     overrides = parse_set_args(set_ or [])
     if strategy is not None:
         if algo not in _strategy_algorithms():
@@ -176,15 +175,16 @@ def train(
                 f"{', '.join(_strategy_algorithms())}"
             )
         overrides["strategy"] = strategy
-    config = build_config(algo, run["preset"], overrides)
-    if run["max_episodes"] is None:  # a step budget alone is not cut by a default one
-        run["max_episodes"] = 0 if run["max_steps"] else entry.default_max_episodes
+    run_config, config = configure(algo, run, overrides)
     if out is None:
-        out = Path("runs") / f"{algo}-{run['env_id']}-{datetime.now():%Y%m%d-%H%M%S}"
-    summary = run_training(
-        RunConfig(algo=algo, **run), config, out=out, progress=not quiet, overwrite=overwrite
-    )
-    _print_summary(summary, out)
+        out = Path("runs") / f"{algo}-{_path_safe(run['env_id'])}-{datetime.now():%Y%m%d-%H%M%S}"
+    result = train_configured(run_config, config, out, progress=not quiet, overwrite=overwrite)
+    _print_summary(result.summary, out)
+
+
+def _path_safe(env_id: str) -> str:
+    """An env id as one directory name (`package.module:make`, `gymnasium/ID`)."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in env_id)
 
 
 def _resume(ctx: typer.Context, run_dir: Path, quiet: bool) -> None:
