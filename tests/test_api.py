@@ -124,10 +124,9 @@ def test_register_env_reads_the_action_space_horizon_and_thresholds(corridors):
     env, params, spec = make_env("CorridorContinuous-v0")
     assert spec is continuous and params.max_steps_in_episode == 10
     assert env.unwrapped.continuous  # wrapped to clip its actions, as the built-in boxes are
-    # re-running a notebook cell is fine; another env under the same id is not
-    assert evoac.register_env("Corridor-v0", make_corridor, solve_score=0.9) is discrete
-    with pytest.raises(EvoacError, match="already registered; pass replace=True"):
+    with pytest.raises(EvoacError, match="'Corridor-v0' is already registered; pass replace="):
         evoac.register_env("Corridor-v0", make_continuous_corridor, solve_score=0.9)
+    assert specs.ENV_SPECS["Corridor-v0"] is discrete
 
 
 @pytest.mark.parametrize(

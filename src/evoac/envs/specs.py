@@ -2,7 +2,9 @@
 
 An `EnvSpec` builds its env (`spec.make()`, gymnax-interface) and says whether a Gymnasium
 twin exists; the built-in ids are Gymnasium's, so a policy trained here can be checked there.
-`CartPole-v0` is gymnax CartPole with a 200-step limit: the paper's task.
+`CartPole-v0` is gymnax CartPole with a 200-step limit: the paper's task. A user's own
+gymnax-interface env is registered with `register_env(env_id, make, solve_score=...)`, or
+named as `package.module:make`; `get_env_spec` is where every `--env` is resolved.
 
 The registry `ENV_SPECS` is read only through this module's global (`register_env`,
 `gymnasium_twins`, `get_env_spec`), so patching `evoac.envs.specs.ENV_SPECS` isolates a test.
@@ -264,8 +266,7 @@ def register_env(
     for `evoac eval --backend gymnasium`, if one exists.
 
     An `EnvSpec` may be given instead of `env_id` and `make` (no other keyword but
-    `replace`). An id already registered is refused unless `replace`, or unless it is the
-    same `make` with the same settings (re-running a notebook cell).
+    `replace`). An id already registered is refused unless `replace`.
     """
     if isinstance(env_id, EnvSpec):
         spec = env_id
@@ -279,14 +280,10 @@ def register_env(
             "gymnasium_id": gymnasium_id,
         }
         spec = _user_env_spec(env_id, make, settings, f"register_env({env_id!r})")
-    known = ENV_SPECS.get(spec.id)
-    same = known is not None and known == spec and known.factory is spec.factory
-    if known is not None and not replace and not same:
+    if spec.id in ENV_SPECS and not replace:
         raise EvoacError(
             f"environment {spec.id!r} is already registered; pass replace=True to replace it"
         )
-    if same and not replace:
-        return known
     ENV_SPECS[spec.id] = spec
     return spec
 
