@@ -146,14 +146,50 @@ def test_summary_of_a_run_where_no_seed_got_there_says_none_within_the_budget(tm
     )
 
 
-@pytest.mark.filterwarnings("ignore:.*CartPole-v0 is out of date")  # Gymnasium on its v0
-def test_readme_python_example_runs_as_written(readme_run, monkeypatch):
+RUN_BLOCKS = """
+import json, sys, traceback
+namespace = {"__name__": "__main__"}
+for line, code in json.loads(sys.stdin.read()):
+    try:
+        exec(compile(code, f"README.md, block at line {line}", "exec"), namespace)
+    except BaseException:
+        traceback.print_exc()
+        sys.exit(f"the README's python block at line {line} failed")
+"""
+
+
+def python_blocks(text: str) -> list[tuple[int, str]]:
+    """`(line, code)` of every ```python block, the line of its opening fence 1-based."""
+    return [
+        (text.count("\n", 0, match.start()) + 1, match.group(1))
+        for match in re.finditer(r"^```python\n(.*?)^```$", text, re.MULTILINE | re.DOTALL)
+    ]
+
+
+def test_python_blocks_are_found():
+    blocks = python_blocks("text\n```python\na = 1\n```\n```bash\nls\n```\n```python\nb\n```\n")
+    assert blocks == [(2, "a = 1\n"), (8, "b\n")]
+
+
+def test_every_python_block_of_the_readme_runs_as_written(readme_run):
+    """In order, in one namespace (as a notebook's cells), in a fresh process, where the
+    README's training command ran."""
     cwd, _, _ = readme_run
-    (block,) = code_blocks(readme_section("Trained policies in plain Gymnasium"), "python")
-    monkeypatch.chdir(cwd)
-    scope: dict = {}
-    exec(compile(block, "README.md", "exec"), scope)
-    assert scope["policy"].seed == 3 and scope["reward"] == 1.0
+    blocks = python_blocks(README.read_text())
+    assert any("evoac.train(" in code for _, code in blocks)
+    assert any("evoac.load_policy(" in code for _, code in blocks)
+    src = str(Path(evoac.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([src, os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run(
+        [sys.executable, "-c", RUN_BLOCKS],
+        input=json.dumps(blocks),
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
 
 
 def test_eval_prints_min_and_max_not_brackets(readme_run):
