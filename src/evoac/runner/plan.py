@@ -203,7 +203,11 @@ class Plan:
                 "(>= 1) or --max-steps (>= 1)"
             )
         total_iterations = min(bounds)
-        iterations_per_block = max(1, math.ceil(run.eval_every / per_iteration))
+        # An evaluation interval past the budget makes one block of the budget, not a block
+        # whose iterations past the budget would all run masked.
+        iterations_per_block = min(
+            total_iterations, max(1, math.ceil(run.eval_every / per_iteration))
+        )
         total_blocks = math.ceil(total_iterations / iterations_per_block)
         likely_blocks = total_blocks
         if run.max_steps:
