@@ -141,8 +141,8 @@ def run_main(argv: list[str], capsys) -> tuple[int, str, str]:
 
 
 BAD_BUDGETS = {
-    "steps below one iteration": (["es", "--max-steps", "10"], ["--max-steps 10", "at least 50"]),
-    "negative steps": (["a2c", "--max-steps", "-1"], ["--max-steps '-1'", ">= 0"]),
+    "steps below one iteration": (["es", "--max-steps", "10"], ["--max-steps=10", "at least 50"]),
+    "negative steps": (["a2c", "--max-steps", "-1"], ["--max-steps=-1", ">= 0"]),
     "no budget": (["a2c", "--max-episodes", "0"], ["--max-episodes", "--max-steps"]),
 }
 

@@ -37,23 +37,34 @@ MAX_PARALLEL = 3  # each process spends seconds importing JAX; more only thrashe
 BAD_INPUTS = {
     "unknown-algorithm": (["nope"], ["'nope'", "a2c", "es-best"]),
     "unknown-env": (["a2c", "--env", "Pong-v9"], ["'Pong-v9'", "CartPole-v0", "Acrobot-v1"]),
-    "unknown-field": (["a2c", "--set", "gama=0.9"], ["'gama'", "gamma"]),
-    "zero-seeds": (["a2c", "--seeds", "0"], ["0", ">= 1"]),
-    "zero-max-episodes": (["a2c", "--max-episodes", "0"], ["max_episodes=0", ">= 1"]),
-    "seeds-not-int": (["a2c", "--seeds", "x"], ["--seeds", "integer"]),
-    "gamma-not-float": (["a2c", "--set", "gamma=abc"], ["'abc'", "float"]),
+    "unknown-field": (["a2c", "--set", "gama=0.9"], ["--set gama=0.9", "gamma"]),
+    "zero-seeds": (["a2c", "--seeds", "0"], ["--seeds=0 is out of range; expected >= 1"]),
+    "zero-max-episodes": (
+        ["a2c", "--max-episodes", "0"],
+        ["--max-episodes=0 and --max-steps=0", ">= 1"],
+    ),
+    "seeds-not-int": (["a2c", "--seeds", "x"], ["--seeds=x", "10 or 0,5,9"]),
+    "negative-seed-in-list": (["a2c", "--seeds", "0,-5"], ["--seeds=0,-5 holds -5", ">= 0"]),
+    "repeated-seed": (["a2c", "--seeds", "3,1,3"], ["--seeds=3,1,3", "seed 3 more than once"]),
+    "seed-and-list": (["a2c", "--seed", "2", "--seeds", "0,1"], ["--seed", "list of --seeds"]),
+    "gamma-not-float": (["a2c", "--set", "gamma=abc"], ["--set gamma=abc", "float"]),
+    "gamma-above-1": (["a2c", "--set", "gamma=1.5"], ["--set gamma=1.5 is out of range"]),
+    "bad-choice": (
+        ["a2c", "--set", "activation=elu"],
+        ["--set activation=elu", "one of relu, tanh"],
+    ),
     "seed-group-not-dividing": (
         ["a2c", "--seeds", "4", "--seed-group", "3"],
-        ["seed_group=3", "the 2 seeds of a device"],
+        ["--seed-group=3", "the 2 seeds of a device"],
     ),
-    "negative-seed-group": (["a2c", "--seed-group", "-1"], ["seed_group=-1", ">= 0"]),
-    "negative-max-episodes": (
-        ["a2c", "--max-episodes", "-1"],
-        ["--max-episodes '-1'", "max_episodes=-1", ">= 0"],
-    ),
-    "devices-not-int": (["a2c", "--devices", "x"], ["--devices 'x'", "integer"]),
-    "zero-eval-episodes": (["a2c", "--eval-episodes=0"], ["--eval-episodes '0'", ">= 1"]),
+    "negative-seed-group": (["a2c", "--seed-group", "-1"], ["--seed-group=-1", ">= 0"]),
+    "negative-max-episodes": (["a2c", "--max-episodes", "-1"], ["--max-episodes=-1", ">= 0"]),
+    "devices-not-int": (["a2c", "--devices", "x"], ["--devices=x is not a valid integer"]),
+    "too-many-devices": (["a2c", "--devices", "64"], ["--devices=64", "at most 2"]),
+    "zero-eval-episodes": (["a2c", "--eval-episodes=0"], ["--eval-episodes=0", ">= 1"]),
 }
+NO_FIELD_NAMES = ("num_seeds", "seed_ids", "max_episodes", "seed_group", "eval_episodes", "(")
+"""What no error line of `evoac train` shows: internal field names, Python tuples."""
 
 # bad inputs that also run as a process of their own (argument parser, EvoacError, file system)
 OWN_PROCESS = ("unknown-algorithm", "seeds-not-int", "unwritable-out")
@@ -214,6 +225,8 @@ def check_bad_input(cli, name, result):
     expected = BAD_INPUTS[name][1] if name in BAD_INPUTS else ["a-regular-file", "not writable"]
     for text in expected:
         assert text in lines[0], (text, lines[0])
+    if name in BAD_INPUTS and name not in ("unknown-field", "too-many-devices"):
+        assert not any(text in lines[0] for text in NO_FIELD_NAMES), lines[0]
     if name != "unwritable-out":
         assert not (cli["tmp"] / name).exists(), "a bad run must not create its --out"
 
@@ -256,10 +269,9 @@ def squeeze(text: str) -> str:
 def test_train_help_has_an_option_per_run_config_field_with_its_help(cli):
     stdout = cli["help"][1]
     for field in dataclasses.fields(RunConfig):
-        if field.name == "algo":
+        if field.name in evoac.cli.NO_OPTION:
             continue
-        flag = {"env_id": "--env", "num_seeds": "--seeds"}.get(field.name)
-        flag = flag or "--" + field.name.replace("_", "-")
+        flag = evoac.cli.flag_name(RunConfig, field.name)
         if field.type in (bool, "bool"):
             flag = f"{flag} / --no-{flag[2:]}"
         assert flag in stdout, flag
@@ -292,9 +304,8 @@ def test_a_run_config_choice_field_becomes_an_option_with_its_choices(monkeypatc
     assert "--backend [gymnax|gymnasium]" in help_text
     assert "where the episodes run" in help_text
     argv = ["train", "a2c", "--backend", "brax"]
-    with pytest.raises(typer.BadParameter) as err:
+    with pytest.raises(evoac.config.FieldError) as err:
         app(args=argv, standalone_mode=False)
-    assert evoac.cli._bad_parameter_message(err.value, argv) == (
-        "--backend 'brax' is not allowed: backend='brax' is not allowed; "
-        "expected one of gymnax, gymnasium"
+    assert err.value.named(evoac.cli.flag_name, str) == (
+        "--backend=brax is not allowed; expected one of gymnax, gymnasium"
     )

@@ -54,7 +54,7 @@ def test_field_help_gives_name_help_default_and_choices():
         ({"lr": 0.0}, "lr=0.0 is out of range; expected > 0.0"),
         ({"steps": 11}, "steps=11 is out of range; expected >= 1 and <= 10"),
         ({"kind": "c"}, "kind='c' is not allowed; expected one of a, b"),
-        ({"hidden": (8, 0)}, "hidden=0 is out of range; expected >= 1"),
+        ({"hidden": (8, 0)}, "hidden=(8, 0) holds 0, which is out of range; expected each >= 1"),
         ({"lr": float("nan")}, "lr=nan is out of range; expected > 0.0"),
         ({"steps": 2.5}, "steps=2.5 is not a valid int"),
         ({"flag": 1}, "flag=1 is not a valid bool"),
@@ -91,7 +91,10 @@ def test_apply_overrides_parses_text_to_the_field_type():
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        ({"lrr": "1"}, "unknown field 'lrr' for Toy; valid fields: flag, hidden, kind, limit, lr,"),
+        (
+            {"lrr": "1"},
+            "lrr='1' is not a field of Toy; valid fields: flag, hidden, kind, limit, lr,",
+        ),
         ({"steps": "many"}, "steps='many' is not a valid int"),
         ({"flag": "maybe"}, "flag='maybe' is not a valid bool"),
         ({"kind": "c"}, "kind='c' is not allowed"),

@@ -340,7 +340,7 @@ def test_out_dir_problems_exit_2_and_touch_nothing(tmp_path, capsys, finished_ru
     code, _, err = run_main(
         ["train", "a2c", "--seeds", "0", "--out", str(finished_run), "--overwrite"], capsys
     )
-    assert_one_line_error(code, err, "num_seeds=0")
+    assert_one_line_error(code, err, "--seeds=0")
     assert snapshot(finished_run) == before  # --overwrite only after everything validated
 
 

@@ -27,9 +27,30 @@ except ImportError:  # recent typer vendors click instead of depending on it
 
 from evoac.jax_setup import configure_jax
 
-RUN_FLAGS = {"env_id": "--env", "num_seeds": "--seeds"}
+RUN_FLAGS = {"env_id": "--env", "num_seeds": "--seeds", "seed_ids": "--seeds"}
 """`evoac train` options named otherwise than their `RunConfig` field."""
+NO_OPTION = ("algo", "seed_ids")
+"""`RunConfig` fields with no option of their own: the ALGO argument; --seeds gives both a
+count (`num_seeds`) and a list (`seed_ids`)."""
+SEEDS_HELP = "; or a comma-separated list of seeds (0,5,9; one seed: 5,)"
 KEYWORD = inspect.Parameter.KEYWORD_ONLY
+
+
+def flag_name(config_cls: type, field: str) -> str:
+    """How `evoac train` names a config field: `--seeds` for `RunConfig.num_seeds`, `--set
+    gamma` for an algorithm's `gamma`. Errors about fields (`config.FieldError`) name these."""
+    from evoac.runner import RunConfig
+
+    if issubclass(config_cls, RunConfig):
+        return RUN_FLAGS.get(field, "--" + field.replace("_", "-"))
+    return f"--set {field}"
+
+
+def _shown(value: Any) -> str:
+    """A value as it is typed on the command line: `0,5,9`, `tanh`."""
+    if isinstance(value, tuple | list):
+        return ",".join(map(str, value))
+    return str(value)
 
 
 @functools.cache
@@ -87,12 +108,14 @@ def _with_run_options(command: typing.Callable) -> typing.Callable:
     hints = typing.get_type_hints(RunConfig)
     options = []
     for field in dataclasses.fields(RunConfig):
-        if field.name == "algo":  # the ALGO argument
+        if field.name in NO_OPTION:
             continue
         hint, default, text = hints[field.name], field.default, field.metadata["help"]
         if field.name == "max_episodes":  # None: the algorithm's own budget
             text = f"{text} [the algorithm's default; none with --max-steps]"
             hint, default = hint | None, None
+        if field.name == "num_seeds":  # a count or a list: parsed by the callback
+            text, hint, default = text + SEEDS_HELP, str, str(default)
         flags = [RUN_FLAGS[field.name]] if field.name in RUN_FLAGS else []
         choices = field.metadata.get("choices")
         metavar = f"[{'|'.join(map(str, choices))}]" if choices else None
@@ -116,16 +139,17 @@ def _with_run_options(command: typing.Callable) -> typing.Callable:
 
 
 def _check_run_option(param: typer.CallbackParam, value: Any) -> Any:
-    """A `RunConfig` option's value checked against its field's range and choices."""
+    """A `RunConfig` option's value checked against its field's range and choices (a
+    `FieldError`, which `main` words with the flag); --seeds parsed to a count or a list."""
     from evoac.config import check_field
-    from evoac.envs import EvoacError
     from evoac.runner import RunConfig
+    from evoac.runner.plan import parse_seeds
 
-    if value is not None:
-        try:
-            check_field(RunConfig, param.name, value)
-        except EvoacError as err:
-            raise typer.BadParameter(str(err)) from None
+    if param.name == "num_seeds":
+        value = parse_seeds(value)
+        check_field(RunConfig, "seed_ids" if isinstance(value, tuple) else "num_seeds", value)
+    elif value is not None:
+        check_field(RunConfig, param.name, value)
     return value
 
 
@@ -161,6 +185,7 @@ def train(
     from evoac.registry import build_config, get_entry
     from evoac.runner import RunConfig
     from evoac.runner import train as run_training
+    from evoac.runner.plan import seed_fields
 
     if resume is not None:
         _resume(ctx, resume, quiet)
@@ -177,6 +202,10 @@ def train(
             )
         overrides["strategy"] = strategy
     config = build_config(algo, run["preset"], overrides)
+    if isinstance(run["num_seeds"], tuple):  # a list of seeds
+        if ctx.get_parameter_source("seed").name != "DEFAULT":
+            raise EvoacError("--seed does not apply to a list of --seeds; drop one")
+        run |= seed_fields(run["num_seeds"])
     if run["max_episodes"] is None:  # a step budget alone is not cut by a default one
         run["max_episodes"] = 0 if run["max_steps"] else entry.default_max_episodes
     if out is None:
@@ -303,9 +332,9 @@ def reproduce(
     from evoac.reproduce import reproduce as run_reproduce
 
     if seeds < 1:
-        raise EvoacError(f"--seeds {seeds} is not allowed; expected >= 1")
+        raise EvoacError(f"--seeds={seeds} is out of range; expected >= 1")
     if max_episodes is not None and max_episodes < 1:
-        raise EvoacError(f"--max-episodes {max_episodes} is not allowed; expected >= 1")
+        raise EvoacError(f"--max-episodes={max_episodes} is out of range; expected >= 1")
     names = [a.strip() for a in algos.split(",") if a.strip()]
     chosen = [v.strip() for v in variants.split(",") if v.strip()]
     paths = run_reproduce(
@@ -426,19 +455,29 @@ def render(
     )
 
 
+TYPE_NAMES = {int: "integer", float: "number", bool: "boolean"}
+TYPE_NAMES |= {"integer": "integer", "float": "number", "boolean": "boolean"}  # click's names
+
+
 def _bad_parameter_message(err: Exception, argv: list[str] | None) -> str:
-    """Click's message for a badly typed value, with the value itself named."""
+    """Click's message for a badly typed value, worded like a `FieldError`: `--episodes=x is
+    not a valid integer`."""
     args = sys.argv[1:] if argv is None else argv
     param = getattr(err, "param", None)
     message = err.format_message().splitlines()[0]
     if message.startswith("Invalid value for") and ": " in message:
         message = message.split(": ", 1)[1]
+    # typer keeps the declared type in `type_descriptor`; the click-based releases in `type`
+    hint = getattr(getattr(param, "type_descriptor", None), "annotation", None)
+    declared = [hint, *typing.get_args(hint), getattr(getattr(param, "type", None), "name", "")]
+    type_name = next((TYPE_NAMES[t] for t in declared if t in TYPE_NAMES), None)
+    message = f"is not a valid {type_name}" if type_name else f"is not allowed: {message}"
     for flag in getattr(param, "opts", []):
         for i, arg in enumerate(args):
             if arg == flag and i + 1 < len(args):
-                return f"{flag} {args[i + 1]!r} is not allowed: {message}"
+                return f"{flag}={args[i + 1]} {message}"
             if arg.startswith(flag + "="):
-                return f"{flag} {arg.split('=', 1)[1]!r} is not allowed: {message}"
+                return f"{flag}={arg.split('=', 1)[1]} {message}"
     return message
 
 
@@ -448,10 +487,14 @@ def main(argv: list[str] | None = None) -> None:
     Bad input gives one line on stderr and exit code 2, never a traceback.
     """
     configure_jax()
+    from evoac.config import FieldError
     from evoac.envs import EvoacError
 
     try:
         code = build_app()(args=argv, standalone_mode=False)
+    except FieldError as err:
+        print(f"error: {err.named(flag_name, _shown)}", file=sys.stderr)
+        sys.exit(2)
     except EvoacError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -11,9 +11,31 @@ import json
 import math
 import types
 import typing
+from collections.abc import Callable
 from typing import Any
 
 from evoac.envs import EvoacError
+
+
+class FieldError(EvoacError):
+    """A bad value of one config field, worded so that each caller names fields its own way.
+
+    `str(err)` names them as the config does (`num_seeds=0 is out of range; expected >= 1`);
+    `err.named(name_of, show)` names them as `name_of(config_cls, field)` does and shows the
+    value with `show` (the CLI: `--seeds=0 is out of range; expected >= 1`). `problem` may
+    mention other fields of `config_cls` as `{field}`; they are named the same way.
+    """
+
+    def __init__(self, config_cls: type, field: str, value: Any, problem: str) -> None:
+        self.config_cls, self.field, self.value, self.problem = config_cls, field, value, problem
+        super().__init__(self.named(lambda _cls, name: name))
+
+    def named(self, name_of: Callable[[type, str], str], show: Callable[[Any], str] = repr) -> str:
+        """The message with every field named by `name_of` and the value shown by `show`."""
+        problem = self.problem
+        for other in dataclasses.fields(self.config_cls):
+            problem = problem.replace(f"{{{other.name}}}", name_of(self.config_cls, other.name))
+        return f"{name_of(self.config_cls, self.field)}={show(self.value)} {problem}"
 
 
 def option(
@@ -55,11 +77,15 @@ def _allowed(meta: dict) -> str:
     return " and ".join(parts)
 
 
-def _check_value(name: str, value: Any, meta: dict) -> None:
-    values = value if isinstance(value, tuple) else (value,)
-    for v in values:
+def _check_value(config_cls: type, name: str, value: Any, meta: dict) -> None:
+    many = isinstance(value, tuple)
+    for v in value if many else (value,):
+        item = f"holds {v!r}, which is " if many else "is "
+        each = "each " if many else ""
         if meta.get("choices") and v not in meta["choices"]:
-            raise EvoacError(f"{name}={v!r} is not allowed; expected {_allowed(meta)}")
+            raise FieldError(
+                config_cls, name, value, f"{item}not allowed; expected {each}{_allowed(meta)}"
+            )
         if isinstance(v, bool) or not isinstance(v, int | float):
             continue
         low, high = meta.get("low"), meta.get("high")
@@ -67,13 +93,15 @@ def _check_value(name: str, value: Any, meta: dict) -> None:
         too_high = high is not None and v > high
         if too_low or too_high or not math.isfinite(v):
             allowed = _allowed(meta) or "a finite number"
-            raise EvoacError(f"{name}={v!r} is out of range; expected {allowed}")
+            raise FieldError(
+                config_cls, name, value, f"{item}out of range; expected {each}{allowed}"
+            )
 
 
 def check_field(config_cls: type, name: str, value: Any) -> None:
-    """Raise a one-line `EvoacError` unless `value` is in field `name`'s range or choices."""
+    """Raise a one-line `FieldError` unless `value` is in field `name`'s range or choices."""
     (field,) = (f for f in dataclasses.fields(config_cls) if f.name == name)
-    _check_value(name, value, field.metadata)
+    _check_value(config_cls, name, value, field.metadata)
 
 
 def _matches(value: Any, hint: Any) -> bool:
@@ -119,11 +147,11 @@ def validate(config: Any) -> Any:
         value = getattr(config, f.name)
         hint = hints.get(f.name, Any)
         if not _matches(value, hint):
-            raise EvoacError(f"{f.name}={value!r} is not a valid {_type_name(hint)}")
+            raise FieldError(type(config), f.name, value, f"is not a valid {_type_name(hint)}")
         if dataclasses.is_dataclass(value):
             validate(value)
         else:
-            _check_value(f.name, value, f.metadata)
+            _check_value(type(config), f.name, value, f.metadata)
     return config
 
 
@@ -131,7 +159,7 @@ def _field_type(config_cls: type, name: str) -> Any:
     return typing.get_type_hints(config_cls)[name]
 
 
-def _coerce(name: str, text: str, hint: Any) -> Any:
+def _coerce(config_cls: type, name: str, text: str, hint: Any) -> Any:
     """Parse the text of `--set name=text` into the field's declared type."""
     origin = typing.get_origin(hint)
     try:
@@ -161,11 +189,10 @@ def _coerce(name: str, text: str, hint: Any) -> Any:
                     return None
             for arg in typing.get_args(hint):
                 if arg is not type(None):
-                    return _coerce(name, text, arg)
+                    return _coerce(config_cls, name, text, arg)
     except (ValueError, TypeError, json.JSONDecodeError):
         pass
-    type_name = getattr(hint, "__name__", str(hint))
-    raise EvoacError(f"{name}={text!r} is not a valid {type_name}")
+    raise FieldError(config_cls, name, text, f"is not a valid {_type_name(hint)}")
 
 
 def apply_overrides(config: Any, overrides: dict[str, Any]) -> Any:
@@ -174,13 +201,16 @@ def apply_overrides(config: Any, overrides: dict[str, Any]) -> Any:
     updates = {}
     for name, value in overrides.items():
         if name not in names:
-            raise EvoacError(
-                f"unknown field {name!r} for {type(config).__name__}; "
-                f"valid fields: {', '.join(sorted(names))}"
+            raise FieldError(
+                type(config),
+                name,
+                value,
+                f"is not a field of {type(config).__name__}; valid fields: "
+                f"{', '.join(sorted(names))}",
             )
         hint = _field_type(type(config), name)
         if isinstance(value, str) and hint is not str:
-            value = _coerce(name, value, hint)
+            value = _coerce(type(config), name, value, hint)
         elif isinstance(value, list):
             value = tuple(value)
         updates[name] = value

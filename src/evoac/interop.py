@@ -125,7 +125,9 @@ def evaluate_run(
     per-seed mean, spread and solved flag (mean >= the env's solve score), and their summary.
     """
     if backend not in BACKENDS:
-        raise EvoacError(f"--backend {backend!r} is not allowed; expected one of {BACKENDS}")
+        raise EvoacError(
+            f"--backend {backend!r} is not allowed; expected one of {', '.join(BACKENDS)}"
+        )
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise EvoacError(f"--episodes {episodes!r} is out of range; expected an integer >= 1")
     trained = load_run(run_dir)

@@ -29,6 +29,7 @@ from evoac.distributions import Categorical, Distribution
 from evoac.envs import EnvSpec, EvoacError, env_dims, make_env
 from evoac.registry import get_entry
 from evoac.runner import RunConfig, read_run_config
+from evoac.runner.plan import describe_seeds
 
 PARAMS_FILE = "policy_params.msgpack"
 
@@ -51,7 +52,7 @@ class TrainedRun:
 
     @property
     def seeds(self) -> list[int]:
-        return list(range(self.run.seed, self.run.seed + self.run.num_seeds))
+        return self.run.seeds
 
     def seed_index(self, seed: int | None) -> int:
         if seed is None:
@@ -59,7 +60,7 @@ class TrainedRun:
         if seed not in self.seeds:
             raise EvoacError(
                 f"seed {seed} is not in the run {str(self.path)!r}; "
-                f"expected one of {self.seeds[0]}..{self.seeds[-1]}"
+                f"expected one of {describe_seeds(self.seeds)}"
             )
         return self.seeds.index(seed)
 

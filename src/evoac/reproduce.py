@@ -18,7 +18,14 @@ from evoac import analysis, plots, registry, survival, verdict
 from evoac.analysis import RunResults, load_run
 from evoac.envs import EvoacError, get_env_spec
 from evoac.registry import VARIANTS, get_entry
-from evoac.runner import atomic_write, prepare_out_dir
+from evoac.runner import (
+    atomic_write,
+    config_digest,
+    config_record,
+    existing_run_files,
+    inspect_run,
+    prepare_out_dir,
+)
 from evoac.survival import MEASURES, SOLVED_MARKS, UNITS
 
 PAPER_ALGORITHMS = ("a2c", "es", "es-best", "vanilla-ea2c", "ea2c")
@@ -428,6 +435,8 @@ def reproduce(
                 )
                 config = build_config(entry.name, name, overrides)
                 jobs.append((run, config, out / "runs" / f"{entry.name}-{name}-{variant}"))
+    if not overwrite:
+        _check_reusable(out, jobs)
     out = prepare_out_dir(out)
     prepare_out_dir(out / "runs")
     bar = make_progress() if progress else None
@@ -464,6 +473,30 @@ def reproduce(
     paths = report(run_dirs, out)
     _write_manifest(out, env_id, preset, num_seeds, run_dirs)
     return paths
+
+
+def _check_reusable(out: Path, jobs: list[tuple[Any, Any, Path]]) -> None:
+    """Refuse, touching nothing, an `out` holding runs with other settings than `jobs`: say
+    what is there and keep it (only `--overwrite` replaces it, and says so)."""
+    for run, config, run_dir in jobs:
+        if not existing_run_files(run_dir):
+            continue
+        there = inspect_run(run_dir, label="--out")
+        if config_digest(there.record) == config_digest(config_record(run, config)):
+            continue
+        manifest = out / "reproduce.json"
+        finished = manifest.is_file()
+        seeds = json.loads(manifest.read_text())["seeds"] if finished else there.run.num_seeds
+        changes = [
+            f"{label} {getattr(there.run, name)} there, {getattr(run, name)} here"
+            for name, label in (("num_seeds", "--seeds"), ("max_episodes", "--max-episodes"))
+            if getattr(there.run, name) != getattr(run, name)
+        ] or ["other settings"]
+        raise EvoacError(
+            f"--out {str(out)!r} holds {'a finished' if finished else 'an unfinished'} "
+            f"{seeds}-seed reproduce of {there.run.env_id} ({', '.join(changes)}); give "
+            "another --out to keep it (--overwrite would delete its runs and retrain them)"
+        )
 
 
 def _write_manifest(

@@ -7,6 +7,7 @@ algorithm (episodes per iteration, parallel episodes) and the environment's spec
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -15,8 +16,10 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from evoac.config import option
-from evoac.envs import EnvSpec, EvoacError
+from evoac.config import FieldError, option
+from evoac.envs import EnvSpec
+
+MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
 
 
 @dataclass(frozen=True)
@@ -28,6 +31,12 @@ class RunConfig:
     preset: str = option("paper", "named configuration of the algorithm")
     seed: int = option(0, "first seed; seeds are seed..seed+num_seeds-1", low=0)
     num_seeds: int = option(10, "number of seeds trained at once", low=1)
+    seed_ids: tuple[int, ...] = option(
+        (),
+        "the seeds, when not seed..seed+num_seeds-1 (num_seeds is their count)",
+        low=0,
+        high=MAX_SEED,
+    )
     max_episodes: int = option(
         1000, "training-episode budget per seed (0: none, with a step budget)", low=0
     )
@@ -59,8 +68,53 @@ class RunConfig:
         low=0,
     )
 
+    def __post_init__(self) -> None:
+        if isinstance(self.seed_ids, list | tuple) and self.seed_ids:
+            object.__setattr__(self, "seed_ids", tuple(self.seed_ids))
+            object.__setattr__(self, "num_seeds", len(self.seed_ids))
 
-MAX_SEED = 2**32 - 1  # seeds become uint32 PRNG keys
+    @property
+    def seeds(self) -> list[int]:
+        """The ids of the run's seeds, in order; each seeds its own PRNG keys, so seed 5
+        trains alike in any list or range it is part of."""
+        if self.seed_ids:
+            return list(self.seed_ids)
+        return list(range(self.seed, self.seed + self.num_seeds))
+
+
+def seed_fields(seeds: int | Sequence[int], first: int = 0) -> dict[str, Any]:
+    """The `RunConfig` fields for `seeds`: a count (the seeds `first`, `first`+1, ...) or a
+    list of seed ids."""
+    if isinstance(seeds, int) and not isinstance(seeds, bool):
+        return {"seed": first, "num_seeds": seeds, "seed_ids": ()}
+    return {"seed": 0, "num_seeds": len(seeds), "seed_ids": tuple(seeds)}
+
+
+def parse_seeds(text: str) -> int | tuple[int, ...]:
+    """`"10"` -> 10 (a count); `"0,5,9"` -> (0, 5, 9) (seed ids; one seed: `"5,"`)."""
+    parts = [part.strip() for part in text.split(",")]
+    try:
+        if len(parts) == 1:
+            return int(parts[0])
+        seeds = tuple(int(part) for part in parts if part)
+        if seeds:
+            return seeds
+    except ValueError:
+        pass
+    raise FieldError(
+        RunConfig,
+        "num_seeds",
+        text,
+        "is not a count or a list of seeds; expected e.g. 10 or 0,5,9",
+    )
+
+
+def describe_seeds(seeds: Sequence[int]) -> str:
+    """`0..9` for a contiguous range, else `0, 5, 9`."""
+    seeds = list(seeds)
+    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}..{seeds[-1]}"
+    return ", ".join(map(str, seeds))
 
 
 def split_devices(num_seeds: int, requested: int = 0) -> int:
@@ -73,15 +127,21 @@ def split_devices(num_seeds: int, requested: int = 0) -> int:
     """
     available = len(jax.devices())
     if requested > available:
-        raise EvoacError(
-            f"devices={requested} but this process has {available}; use 0 (all) or at most "
-            f"{available} (more CPU devices: EVOAC_CPU_DEVICES=N for the evoac command, "
-            "evoac.configure_jax(cpu_devices=N) before importing jax in Python)"
+        raise FieldError(
+            RunConfig,
+            "devices",
+            requested,
+            f"but this process has {available}; use 0 (all) or at most {available} (more CPU "
+            "devices: EVOAC_CPU_DEVICES=N for the evoac command, "
+            "evoac.configure_jax(cpu_devices=N) before importing jax in Python)",
         )
     if requested:
         if num_seeds % requested:
-            raise EvoacError(
-                f"devices={requested} does not divide the {num_seeds} seeds; use a divisor or 0"
+            raise FieldError(
+                RunConfig,
+                "devices",
+                requested,
+                f"does not divide the {num_seeds} seeds; use a divisor or 0",
             )
         return requested
     return max(d for d in range(1, min(available, num_seeds) + 1) if num_seeds % d == 0)
@@ -114,9 +174,11 @@ def seed_group_size(
     """
     if requested:
         if seeds_per_device % requested:
-            raise EvoacError(
-                f"seed_group={requested} does not divide the {seeds_per_device} seeds of a "
-                f"device; use a divisor or 0"
+            raise FieldError(
+                RunConfig,
+                "seed_group",
+                requested,
+                f"does not divide the {seeds_per_device} seeds of a device; use a divisor or 0",
             )
         return requested
     most = max(1, target // max(1, parallel_episodes))
@@ -124,11 +186,27 @@ def seed_group_size(
 
 
 def check_seeds(run: RunConfig) -> None:
-    """Raise a one-line error if the run's seeds go past `MAX_SEED`."""
+    """Raise a one-line error if the run's seeds go past `MAX_SEED`, repeat one, or give
+    both a first seed and a list."""
+    if run.seed_ids:
+        if run.seed:
+            raise FieldError(
+                RunConfig, "seed", run.seed, "does not apply to a list of {seed_ids}; drop one"
+            )
+        repeated = sorted({s for s in run.seed_ids if run.seed_ids.count(s) > 1})
+        if repeated:
+            raise FieldError(
+                RunConfig, "seed_ids", run.seed_ids, f"lists seed {repeated[0]} more than once"
+            )
+        return
     last_seed = run.seed + run.num_seeds - 1
     if last_seed > MAX_SEED:
-        raise EvoacError(
-            f"seeds {run.seed}..{last_seed} go past {MAX_SEED}; lower --seed or --seeds"
+        raise FieldError(
+            RunConfig,
+            "seed",
+            run.seed,
+            f"with {{num_seeds}}={run.num_seeds} gives seeds up to {last_seed}, past "
+            f"{MAX_SEED}; lower one",
         )
 
 
@@ -184,23 +262,30 @@ class Plan:
         bounds = []
         if run.max_episodes:
             if run.max_episodes < per_iteration:
-                raise EvoacError(
-                    f"max_episodes={run.max_episodes} is below one iteration of {run.algo} "
-                    f"({per_iteration} episodes); use at least {per_iteration}"
+                raise FieldError(
+                    RunConfig,
+                    "max_episodes",
+                    run.max_episodes,
+                    f"is below one iteration of {run.algo} ({per_iteration} episodes); use at "
+                    f"least {per_iteration}",
                 )
             bounds.append(run.max_episodes // per_iteration)
         if run.max_steps:
             if run.max_steps < fewest_steps:
-                raise EvoacError(
-                    f"--max-steps {run.max_steps} (max_steps) is below one iteration of "
-                    f"{run.algo} (at least {fewest_steps} steps); use at least {fewest_steps}, "
-                    "or 0 for no step budget"
+                raise FieldError(
+                    RunConfig,
+                    "max_steps",
+                    run.max_steps,
+                    f"is below one iteration of {run.algo} (at least {fewest_steps} steps); "
+                    f"use at least {fewest_steps}, or 0 for no step budget",
                 )
             bounds.append(math.ceil(run.max_steps / fewest_steps))
         if not bounds:
-            raise EvoacError(
-                "no training budget: max_episodes=0 and max_steps=0; give --max-episodes "
-                "(>= 1) or --max-steps (>= 1)"
+            raise FieldError(
+                RunConfig,
+                "max_episodes",
+                0,
+                "and {max_steps}=0 leave no training budget; give either one >= 1",
             )
         total_iterations = min(bounds)
         iterations_per_block = max(1, math.ceil(run.eval_every / per_iteration))
@@ -223,7 +308,7 @@ class Plan:
             iterations_per_block=iterations_per_block,
             total_blocks=total_blocks,
             chunk_blocks=run.chunk_blocks or max(1, math.ceil(likely_blocks / 20)),
-            seeds=list(range(run.seed, run.seed + run.num_seeds)),
+            seeds=run.seeds,
             num_devices=num_devices,
             mesh=Mesh(np.array(jax.devices()[:num_devices]), ("seeds",)),
             seed_group=seed_group_size(local_seeds, algorithm.parallel_episodes, run.seed_group),

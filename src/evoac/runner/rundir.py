@@ -97,14 +97,17 @@ def config_record(run: RunConfig, algo_config: Any) -> dict:
     }
 
 
-def config_digest(record: dict) -> str:
-    """A fingerprint of a run's settings (not of the package versions).
+LATER_RUN_FIELDS = ("max_steps", "seed_ids")
+"""`RunConfig` fields added after runs were first written: at their default (0, empty) they
+fingerprint as a config.json without them, so that older runs still resume."""
 
-    No step budget (`max_steps` 0) fingerprints as a config.json written before step budgets
-    (no `max_steps`), so that those runs still resume."""
+
+def config_digest(record: dict) -> str:
+    """A fingerprint of a run's settings (not of the package versions); see
+    `LATER_RUN_FIELDS`."""
     run = record.get("run")
-    if isinstance(run, dict) and not run.get("max_steps"):
-        run = {k: v for k, v in run.items() if k != "max_steps"}
+    if isinstance(run, dict):
+        run = {k: v for k, v in run.items() if k not in LATER_RUN_FIELDS or v}
     canonical = json.dumps({"run": run, "algo_config": record.get("algo_config")}, sort_keys=True)
     return hashlib.sha256(canonical.encode()).hexdigest()
 
@@ -114,17 +117,21 @@ def existing_run_files(out: Path) -> list[str]:
     return [name for name in RUN_FILES if (out / name).exists()] if out.is_dir() else []
 
 
+def _stale_temps(out: Path) -> list[Path]:
+    return [tmp for name in RUN_FILES for tmp in out.glob(f".{name}.*.tmp")]
+
+
 def remove_stale_temps(out: Path) -> None:
     """Temporary files of `atomic_write` that a kill left behind."""
-    for name in RUN_FILES:
-        for tmp in out.glob(f".{name}.*.tmp"):
-            tmp.unlink(missing_ok=True)
+    for tmp in _stale_temps(out):
+        tmp.unlink(missing_ok=True)
 
 
 def check_out_dir(out: Path, overwrite: bool = False) -> None:
     """Raise a one-line error, touching nothing, if `out` cannot take a new run.
 
-    An `out` that already holds a run is refused unless `overwrite`.
+    An `out` that already holds a run is refused unless `overwrite`; a directory with other
+    files and no run is always refused (`overwrite` replaces a run's files, only those).
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -135,6 +142,14 @@ def check_out_dir(out: Path, overwrite: bool = False) -> None:
             f"--out {str(out)!r} already holds a run ({found[0]}); use --resume {out} to "
             "continue it, --overwrite to replace it, or another --out"
         )
+    if not found and out.is_dir():
+        others = sorted(set(out.iterdir()) - set(_stale_temps(out)))
+        if others:
+            raise EvoacError(
+                f"--out {str(out)!r} is a directory that holds no evoac run but "
+                f"{len(others)} other entr{'y' if len(others) == 1 else 'ies'} (such as "
+                f"{others[0].name!r}); give a new or empty directory"
+            )
 
 
 @contextlib.contextmanager
