@@ -337,6 +337,14 @@ def test_out_dir_problems_exit_2_and_touch_nothing(tmp_path, capsys, finished_ru
         assert_one_line_error(code, err, str(out))
     assert a_file.read_text() == "x"
 
+    not_a_run = tmp_path / "not-a-run"
+    not_a_run.mkdir()
+    (not_a_run / "notes.txt").write_text("mine")
+    for extra in ([], ["--overwrite"]):  # --overwrite replaces a run's files, nothing else
+        code, _, err = run_main(["train", "a2c", "--out", str(not_a_run), *extra], capsys)
+        assert_one_line_error(code, err, str(not_a_run), "holds no evoac run", "'notes.txt'")
+        assert [p.name for p in not_a_run.iterdir()] == ["notes.txt"]
+
     code, _, err = run_main(
         ["train", "a2c", "--seeds", "0", "--out", str(finished_run), "--overwrite"], capsys
     )

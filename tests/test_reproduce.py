@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from evoac import survival
+from evoac import cli, survival
 from evoac.analysis import load_run
 from evoac.reproduce import TABLE_COLUMNS, report, reproduce
 from evoac.survival import UNITS
@@ -179,3 +179,18 @@ def test_reproduce_rejects_an_unknown_preset_before_training(tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1
     assert "nope" in result.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_reproduce_into_a_run_with_other_seeds_says_what_is_there_and_keeps_it(
+    small_reproduction, capsys
+):
+    out, _ = small_reproduction
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["reproduce", "--seeds", "3", "--max-episodes", "600", "--out", str(out)])
+    line = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and "\n" not in line
+    for text in ("a finished 2-seed reproduce of CartPole-v0", "--seeds 2 there, 3 here"):
+        assert text in line, line
+    assert "another --out" in line and "--overwrite would delete" in line
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before

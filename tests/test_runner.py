@@ -4,6 +4,7 @@ Every run here compiles once (seconds), so the runs are module fixtures shared b
 """
 
 import csv
+import json
 from pathlib import Path
 
 import jax
@@ -18,10 +19,12 @@ from evoac.runner import (
     History,
     RunConfig,
     Trainer,
+    resume,
     seed_group_size,
     split_devices,
     train,
 )
+from evoac.runner.plan import seed_fields
 
 TIMING_KEYS = {"wall_time_s", "compile_time_s", "steps_per_s"}
 
@@ -153,6 +156,31 @@ def test_seed_alone_and_chunk_size_do_not_change_results(a2c_batch, tmp_path):
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), single, batched
     )
+
+
+def test_a_listed_seed_trains_as_in_a_range_and_resume_keeps_the_list(a2c_batch, tmp_path):
+    """Seeds 6 and 3 as a list: each equals its seed of the 0..7 run; the summary, curves and
+    config record the ids, and a resumed run keeps them."""
+    out = tmp_path / "listed"
+    listed = run(out, A2C_OVERRIDES, **(A2C_RUN | seed_fields([6, 3])))
+    summary, rows, params = a2c_batch
+    assert listed[0]["seeds"] == [6, 3]
+    assert [p["seed"] for p in listed[0]["per_seed"]] == [6, 3]
+    for i, seed in enumerate([6, 3]):
+        assert listed[0]["per_seed"][i] == summary["per_seed"][seed]
+        assert seed_rows(listed[1], seed) == seed_rows(rows, seed)
+        jax.tree.map(
+            lambda a, b, i=i, seed=seed: np.testing.assert_allclose(
+                a[i], b[seed], rtol=1e-5, atol=1e-6
+            ),
+            listed[2],
+            params,
+        )
+    record = json.loads((out / "config.json").read_text())["run"]
+    assert (record["seed_ids"], record["num_seeds"]) == ([6, 3], 2)
+    (out / "summary.json").unlink()  # as if killed before the end: resume finishes it
+    resumed = resume(out, progress=False)
+    assert without_timing(resumed) | {"resumes": 0} == without_timing(listed[0]) | {"resumes": 0}
 
 
 def test_seeds_split_over_the_most_devices_that_divide_them():
