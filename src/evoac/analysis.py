@@ -196,12 +196,17 @@ def km_summary(
 
 
 def mean_ci_band(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-column mean and a 95% t-interval over rows (seeds), ignoring NaN."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.nanmean(matrix, axis=0)
-        n = np.sum(~np.isnan(matrix), axis=0)
-        sem = np.nanstd(matrix, axis=0, ddof=1) / np.sqrt(n)
-        half = stats.t.ppf(0.975, np.maximum(n - 1, 1)) * np.nan_to_num(sem)
+    """Per-column mean and a 95% t-interval over rows (seeds), ignoring NaN.
+
+    A column with one seed gets a zero-width interval, one with none NaN throughout (computed
+    from the counts, so that numpy warns about neither)."""
+    valid = ~np.isnan(matrix)
+    n = valid.sum(axis=0)
+    filled = np.where(valid, matrix, 0.0)
+    mean = np.where(n > 0, filled.sum(axis=0) / np.maximum(n, 1), np.nan)
+    squares = np.where(valid, (filled - mean) ** 2, 0.0).sum(axis=0)
+    sem = np.sqrt(squares / np.maximum(n - 1, 1) / np.maximum(n, 1))
+    half = np.where(n > 1, stats.t.ppf(0.975, np.maximum(n - 1, 1)) * sem, 0.0)
     return mean, mean - half, mean + half
 
 

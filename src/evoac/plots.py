@@ -8,7 +8,6 @@ mountaincar squares, others hashed; `_distinct` breaks a hash tie), so presets s
 
 from __future__ import annotations
 
-import warnings
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -117,12 +116,14 @@ def seed_band(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, n
     bootstrap would give about that range at so few seeds anyway. Clipping keeps the t-interval
     where it says something (many seeds) with no resampling noise and no cost.
     """
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # an x with no seed left: NaN
-        mean, lo, hi = mean_ci_band(matrix)
-        lo = np.maximum(lo, np.nanmin(matrix, axis=0))
-        hi = np.minimum(hi, np.nanmax(matrix, axis=0))
-    return mean, lo, hi, np.sum(~np.isnan(matrix), axis=0)
+    mean, lo, hi = mean_ci_band(matrix)
+    counts = np.sum(~np.isnan(matrix), axis=0)
+    seeded = counts > 0  # an x with no seed left stays NaN, without numpy's warning
+    lowest = np.min(np.where(np.isnan(matrix), np.inf, matrix), axis=0, initial=np.inf)
+    highest = np.max(np.where(np.isnan(matrix), -np.inf, matrix), axis=0, initial=-np.inf)
+    lo = np.where(seeded, np.maximum(lo, lowest), np.nan)
+    hi = np.where(seeded, np.minimum(hi, highest), np.nan)
+    return mean, lo, hi, counts
 
 
 def seeds_text(counts: np.ndarray) -> str:
