@@ -1,14 +1,23 @@
 """ES strategies, the paper's and evosax's, behind one ask / tell interface that maximises."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from evosax.core.optimizer import clipup as evosax_clipup
 
 from evoac.cli import main
 from evoac.envs import EvoacError
 from evoac.registry import build_config
-from evoac.strategies import EVOSAX_STRATEGIES, EvosaxES, make_strategy, strategy_names
+from evoac.strategies import (
+    EVOSAX_STRATEGIES,
+    EvosaxES,
+    clipup,
+    make_strategy,
+    strategy_names,
+)
 
 NUM_DIMS = 6
 TARGET = jnp.linspace(-1.0, 1.0, NUM_DIMS)
@@ -170,3 +179,18 @@ def test_cli_strategy_flag_needs_an_algorithm_with_a_strategy(capsys):
         main(["train", "a2c", "--strategy", "cma_es", "--quiet"])
     assert exit_info.value.code == 2
     assert "a2c has no ES strategy; --strategy applies to es" in capsys.readouterr().err
+
+
+def test_clipup_takes_evosax_steps_without_its_deprecated_global_norm():
+    params = jnp.linspace(-1.0, 1.0, 5)
+    theirs, ours = evosax_clipup(learning_rate=0.03, max_velocity=0.06), clipup(0.03, 0.06)
+    state_theirs, state_ours = theirs.init(params), ours.init(params)
+    for step in range(4):  # a growing gradient: the velocity gets clipped from some step on
+        grad = jnp.sin(params * (step + 1)) * 10.0**step
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # evosax's own call
+            update_theirs, state_theirs = theirs.update(grad, state_theirs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", DeprecationWarning)
+            update_ours, state_ours = ours.update(grad, state_ours)
+        np.testing.assert_array_equal(update_ours, update_theirs)

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from evosax.algorithms import distribution_based_algorithms
-from evosax.core.optimizer import clipup
+from evosax.core.optimizer import ScaleByClipUpState
 from flax import struct
 
 from evoac.algorithm import Strategy
@@ -153,6 +153,32 @@ class BestES(GaussianES):
             mean=jnp.where(replace, population[best], state.mean),
             parent_fitness=jnp.where(replace, fitness[best], state.parent_fitness),
         )
+
+
+def clipup(
+    learning_rate: float, max_velocity: float, momentum: float = 0.9, eps: float = 1e-8
+) -> optax.GradientTransformation:
+    """ClipUp (Toklu et al. 2020) exactly as evosax builds it (normalised gradient, momentum,
+    velocity clipped to `max_velocity`), with `optax.tree.norm` where evosax's calls the
+    deprecated `optax.global_norm` on every step."""
+    max_ratio = max_velocity / learning_rate
+
+    def init(params: Any) -> ScaleByClipUpState:
+        zeros = jax.tree.map(jnp.zeros_like, params)
+        return ScaleByClipUpState(velocity=zeros, count=jnp.zeros([], dtype=jnp.int32))
+
+    def update(updates: Any, state: ScaleByClipUpState, params: Any = None) -> tuple:
+        velocity = jax.tree.map(lambda v, u: momentum * v + u, state.velocity, updates)
+        norm = optax.tree.norm(velocity)
+        scale = jnp.where(norm > max_ratio, max_ratio / norm, 1.0)
+        velocity = jax.tree.map(lambda v: v * scale, velocity)
+        return velocity, ScaleByClipUpState(velocity=velocity, count=state.count + 1)
+
+    return optax.chain(
+        optax.normalize_by_update_norm(eps=eps),
+        optax.GradientTransformation(init, update),
+        optax.scale_by_learning_rate(learning_rate),
+    )
 
 
 OPTIMIZERS: dict[str, Callable[[float], optax.GradientTransformation]] = {
