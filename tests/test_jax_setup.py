@@ -123,6 +123,50 @@ def test_configure_jax_rejects_a_bad_device_count(bad):
         evoac.configure_jax(cpu_devices=bad)
 
 
+GPU_CASES = """
+import json, os
+from evoac.jax_setup import _backend_started, configure_jax, gpu_visible
+results = {}
+for name, environ in json.loads(os.environ.pop("CASES")).items():
+    for key in ("JAX_PLATFORMS", "EVOAC_CPU_DEVICES", "XLA_FLAGS"):
+        os.environ.pop(key, None)
+    os.environ.update(environ)
+    visible = gpu_visible()
+    configure_jax()
+    results[name] = [visible, os.environ.get("XLA_FLAGS")]
+print(json.dumps(results | {"backend_started": _backend_started()}))
+"""
+
+
+def test_configure_jax_leaves_the_flags_alone_where_jax_will_run_on_a_gpu():
+    """Judged without starting a backend: JAX_PLATFORMS decides; this CPU machine has no GPU
+    plugin or device, so without it the CPU devices are split as before."""
+    cases = {
+        "cuda": {"JAX_PLATFORMS": "cuda"},
+        "cuda first": {"JAX_PLATFORMS": "cuda,cpu"},
+        "cuda, cpu devices asked": {"JAX_PLATFORMS": "cuda", "EVOAC_CPU_DEVICES": "3"},
+        "cpu": {"JAX_PLATFORMS": "cpu"},
+        "this machine": {},
+    }
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_", "EVOAC_", "JAX_"))}
+    proc = subprocess.run(
+        [sys.executable, "-c", GPU_CASES],
+        env=env | {"CASES": json.dumps(cases)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    results = json.loads(proc.stdout.splitlines()[-1])
+    assert results.pop("backend_started") is False  # none was started to find out
+    assert results["cuda"] == results["cuda first"] == [True, None]
+    visible, flags = results["cuda, cpu devices asked"]
+    assert visible and COUNT_3 in flags
+    for name in ("cpu", "this machine"):
+        visible, flags = results[name]
+        assert not visible and DEVICE_COUNT_FLAG in flags, name
+
+
 def test_xla_flags_adds_only_what_is_not_set():
     assert xla_flags("", 3).split() == [COUNT_3, *SPEED_FLAGS]
     assert xla_flags("", 3, speed=False) == COUNT_3

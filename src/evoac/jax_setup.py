@@ -14,9 +14,12 @@ backend; gymnax, evosax and evoac's modules do).
 
 from __future__ import annotations
 
+import glob
 import os
+import re
 import sys
 import warnings
+from importlib import metadata
 
 CPU_DEVICES_ENV = "EVOAC_CPU_DEVICES"
 """How many CPU devices `configure_jax()` gives JAX when not told (default: one per core)."""
@@ -48,6 +51,39 @@ benchmarks/LOG.md; results bit for bit the same with or without them).
 TESTED_JAXLIB = ((0, 10),)
 """jaxlib releases known to have `SPEED_FLAGS`: XLA aborts the process on a flag it does not
 know, so on other releases only the device count is set."""
+
+
+GPU_PLUGIN = re.compile(r"jax[-_.](cuda|rocm)\d*[-_.](plugin|pjrt)", re.IGNORECASE)
+"""Distributions that give JAX a GPU backend (`pip install 'evoac[cuda]'` brings the CUDA 12
+ones)."""
+
+
+def gpu_visible() -> bool:
+    """Whether JAX will run on a GPU, judged without starting a backend where none runs yet.
+
+    `JAX_PLATFORMS` decides when set (any platform but cpu counts). Otherwise a GPU is seen
+    when a JAX GPU plugin is installed and its device exists: `/dev/nvidia0`... for CUDA
+    (unless `CUDA_VISIBLE_DEVICES` hides every device), `/dev/kfd` for ROCm. Once JAX's backend
+    runs, its default backend decides.
+    """
+    if _backend_started():
+        import jax
+
+        return jax.default_backend() != "cpu"
+    platforms = os.environ.get("JAX_PLATFORMS", "").strip().lower()
+    if platforms:
+        return any(name.strip() not in ("", "cpu") for name in platforms.split(","))
+    hidden = os.environ.get("CUDA_VISIBLE_DEVICES", "unset").strip() in ("", "-1")
+    devices = {"cuda": not hidden and bool(glob.glob("/dev/nvidia[0-9]*"))}
+    devices["rocm"] = os.path.exists("/dev/kfd")
+    if not any(devices.values()):  # most CPU machines: no need to read the installed packages
+        return False
+    kinds = {match.group(1).lower() for match in map(GPU_PLUGIN.match, _distributions()) if match}
+    return any(devices[kind] for kind in kinds)
+
+
+def _distributions() -> list[str]:
+    return [dist.metadata["Name"] or "" for dist in metadata.distributions()]
 
 
 def cpu_device_count() -> int:
@@ -90,8 +126,11 @@ def configure_jax(cpu_devices: int | None = None) -> None:
       already there, else `$EVOAC_CPU_DEVICES`, else one per core this process may use.
     - `SPEED_FLAGS`, on the jaxlib releases they were tested on.
 
-    `EVOAC_XLA_FLAGS=0` leaves `XLA_FLAGS` alone. Called once JAX's backend runs, it cannot
-    change the device count or the flags: it warns in one line and leaves `XLA_FLAGS` alone.
+    Where JAX will run on a GPU (`gpu_visible`), the seeds go over the GPUs, so it sets
+    neither (the CPU flags were measured on CPUs only), unless `cpu_devices` or
+    `$EVOAC_CPU_DEVICES` asks for CPU devices. `EVOAC_XLA_FLAGS=0` leaves `XLA_FLAGS` alone.
+    Called once JAX's backend runs, it cannot change the device count or the flags: it warns
+    in one line and leaves `XLA_FLAGS` alone.
     Either way, JAX then lowers its threefry hash unrolled on CPU: the same random bits,
     cheaper steps, for the programs compiled from then on.
     """
@@ -129,6 +168,9 @@ def _flags_disabled() -> bool:
 
 def _set_xla_flags(cpu_devices: int | None) -> None:
     if _flags_disabled():
+        return
+    asked = cpu_devices is not None or os.environ.get(CPU_DEVICES_ENV, "").strip()
+    if not asked and gpu_visible():
         return
     current = os.environ.get("XLA_FLAGS", "")
     wanted = xla_flags(current, cpu_devices, speed=_jaxlib_tested())
