@@ -114,11 +114,11 @@ def _with_run_options(command: typing.Callable) -> typing.Callable:
         if field.name == "max_episodes":  # None: the algorithm's own budget
             text = f"{text} [the algorithm's default; none with --max-steps]"
             hint, default = hint | None, None
-        if field.name == "num_seeds":  # a count or a list: parsed by the callback
-            text, hint, default = text + SEEDS_HELP, str, str(default)
-        flags = [RUN_FLAGS[field.name]] if field.name in RUN_FLAGS else []
         choices = field.metadata.get("choices")
         metavar = f"[{'|'.join(map(str, choices))}]" if choices else None
+        if field.name == "num_seeds":  # a count or a list: parsed by the callback
+            text, hint, default, metavar = text + SEEDS_HELP, str, str(default), "<int|list>"
+        flags = [RUN_FLAGS[field.name]] if field.name in RUN_FLAGS else []
         info = typer.Option(*flags, help=text, metavar=metavar, callback=_check_run_option)
         options.append(
             inspect.Parameter(
