@@ -46,7 +46,7 @@ BAD_INPUTS = {
     "seeds-not-int": (["a2c", "--seeds", "x"], ["--seeds=x", "10 or 0,5,9"]),
     "negative-seed-in-list": (["a2c", "--seeds", "0,-5"], ["--seeds=0,-5 holds -5", ">= 0"]),
     "repeated-seed": (["a2c", "--seeds", "3,1,3"], ["--seeds=3,1,3", "seed 3 more than once"]),
-    "seed-and-list": (["a2c", "--seed", "2", "--seeds", "0,1"], ["--seed", "list of --seeds"]),
+    "seed-and-list": (["a2c", "--seed", "2", "--seeds", "0,1"], ["--seed=2", "list of --seeds"]),
     "gamma-not-float": (["a2c", "--set", "gamma=abc"], ["--set gamma=abc", "float"]),
     "gamma-above-1": (["a2c", "--set", "gamma=1.5"], ["--set gamma=1.5 is out of range"]),
     "bad-choice": (

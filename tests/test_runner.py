@@ -24,7 +24,6 @@ from evoac.runner import (
     split_devices,
     train,
 )
-from evoac.runner.plan import seed_fields
 
 TIMING_KEYS = {"wall_time_s", "compile_time_s", "steps_per_s"}
 
@@ -162,7 +161,7 @@ def test_a_listed_seed_trains_as_in_a_range_and_resume_keeps_the_list(a2c_batch,
     """Seeds 6 and 3 as a list: each equals its seed of the 0..7 run; the summary, curves and
     config record the ids, and a resumed run keeps them."""
     out = tmp_path / "listed"
-    listed = run(out, A2C_OVERRIDES, **(A2C_RUN | seed_fields([6, 3])))
+    listed = run(out, A2C_OVERRIDES, **(A2C_RUN | {"seed_ids": (6, 3)}))
     summary, rows, params = a2c_batch
     assert listed[0]["seeds"] == [6, 3]
     assert [p["seed"] for p in listed[0]["per_seed"]] == [6, 3]

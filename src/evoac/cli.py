@@ -185,7 +185,6 @@ def train(
     from evoac.registry import build_config, get_entry
     from evoac.runner import RunConfig
     from evoac.runner import train as run_training
-    from evoac.runner.plan import seed_fields
 
     if resume is not None:
         _resume(ctx, resume, quiet)
@@ -202,10 +201,8 @@ def train(
             )
         overrides["strategy"] = strategy
     config = build_config(algo, run["preset"], overrides)
-    if isinstance(run["num_seeds"], tuple):  # a list of seeds
-        if ctx.get_parameter_source("seed").name != "DEFAULT":
-            raise EvoacError("--seed does not apply to a list of --seeds; drop one")
-        run |= seed_fields(run["num_seeds"])
+    if isinstance(run["num_seeds"], tuple):  # a list of seeds; RunConfig counts them
+        run["seed_ids"] = run["num_seeds"]
     if run["max_episodes"] is None:  # a step budget alone is not cut by a default one
         run["max_episodes"] = 0 if run["max_steps"] else entry.default_max_episodes
     if out is None:

@@ -82,14 +82,6 @@ class RunConfig:
         return list(range(self.seed, self.seed + self.num_seeds))
 
 
-def seed_fields(seeds: int | Sequence[int], first: int = 0) -> dict[str, Any]:
-    """The `RunConfig` fields for `seeds`: a count (the seeds `first`, `first`+1, ...) or a
-    list of seed ids."""
-    if isinstance(seeds, int) and not isinstance(seeds, bool):
-        return {"seed": first, "num_seeds": seeds, "seed_ids": ()}
-    return {"seed": 0, "num_seeds": len(seeds), "seed_ids": tuple(seeds)}
-
-
 def parse_seeds(text: str) -> int | tuple[int, ...]:
     """`"10"` -> 10 (a count); `"0,5,9"` -> (0, 5, 9) (seed ids; one seed: `"5,"`)."""
     parts = [part.strip() for part in text.split(",")]
