@@ -166,6 +166,8 @@ def configure(
     budget (`max_steps`), as in `evoac train`."""
     entry = get_entry(algo)
     settings = dict(run_settings)
+    if isinstance(settings.get("num_seeds"), list | tuple):  # seed ids; RunConfig counts them
+        settings["seed_ids"] = tuple(settings.pop("num_seeds"))
     if settings.get("max_episodes") is None:  # a step budget alone is not cut by a default one
         settings["max_episodes"] = 0 if settings.get("max_steps") else entry.default_max_episodes
     preset = settings.get("preset", RunConfig.preset)
@@ -193,7 +195,7 @@ def train(
     algo: str,
     env: str = RunConfig.env_id,
     *,
-    seeds: int = RunConfig.num_seeds,
+    seeds: int | Sequence[int] = RunConfig.num_seeds,
     preset: str = RunConfig.preset,
     max_episodes: int | None = None,
     max_steps: int = RunConfig.max_steps,
@@ -203,6 +205,8 @@ def train(
     **settings: Any,
 ) -> Run:
     """Train `seeds` seeds of `algo` on `env` at once, as `evoac train` does; return the `Run`.
+
+    `seeds` is a count (seeds `seed`, `seed + 1`, ...) or the seed ids themselves (`[0, 5, 9]`).
 
     `env` is a registered id (`evoac list`, `register_env`) or `package.module:make`.
     `max_episodes` (default: the algorithm's; none with `max_steps` alone) and `max_steps`

@@ -29,6 +29,7 @@ from evoac.distributions import Categorical, Distribution
 from evoac.envs import EnvSpec, EvoacError, env_dims, make_env
 from evoac.registry import get_entry
 from evoac.runner import RunConfig, read_run_config
+from evoac.runner.plan import describe_seeds
 
 PARAMS_FILE = "policy_params.msgpack"
 
@@ -52,7 +53,7 @@ class TrainedRun:
 
     @property
     def seeds(self) -> list[int]:
-        return list(range(self.run.seed, self.run.seed + self.run.num_seeds))
+        return self.run.seeds
 
     def seed_index(self, seed: int | None) -> int:
         if seed is None:
@@ -61,7 +62,7 @@ class TrainedRun:
             where = "" if self.path is None else f" {str(self.path)!r}"
             raise EvoacError(
                 f"seed {seed} is not in the run{where}; "
-                f"expected one of {self.seeds[0]}..{self.seeds[-1]}"
+                f"expected one of {describe_seeds(self.seeds)}"
             )
         return self.seeds.index(seed)
 
