@@ -122,7 +122,7 @@ def test_summary_says_how_many_seeds_got_there_and_gives_both_rates(readme_run):
            "[95% CI " in first  # fmt: skip
     match = re.fullmatch(
         r"(\d+\.\d) s wall, (\d+\.\d) s of it compiling; ([\d,]+) training env steps over all "
-        r"4 seeds: ([\d.]+)(k|M)? steps/s steady \(compile excluded\), ([\d.]+)(k|M)? steps/s "
+        r"4 seeds: ([\d.,]+)(k|M)? steps/s steady \(compile excluded\), ([\d.,]+)(k|M)? steps/s "
         r"over the whole wall time",
         rates,
     )
@@ -131,8 +131,9 @@ def test_summary_says_how_many_seeds_got_there_and_gives_both_rates(readme_run):
     assert int(match[3].replace(",", "")) == steps
     scale = {"k": 1e3, "M": 1e6, None: 1}
     wall, compile_s = summary["wall_time_s"], summary["compile_time_s"]
-    assert float(match[4]) * scale[match[5]] == pytest.approx(steps / (wall - compile_s), 0.01)
-    assert float(match[6]) * scale[match[7]] == pytest.approx(steps / wall, 0.01)
+    steady, whole = (float(match[i].replace(",", "")) * scale[match[i + 1]] for i in (4, 6))
+    assert steady == pytest.approx(steps / (wall - compile_s), 0.01)
+    assert whole == pytest.approx(steps / wall, 0.01)
     assert where == "results: runs/a2c"
 
 
