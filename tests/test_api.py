@@ -208,10 +208,10 @@ def test_policy_acts_as_load_policy_does(in_memory, tmp_path):
     [
         ({"algo": "nope"}, "unknown algorithm 'nope'; valid algorithms: a2c"),
         ({"env": "Pong-v9"}, "unknown environment 'Pong-v9'; valid ids: CartPole-v0"),
-        ({"gama": 0.9}, "unknown field 'gama' for A2CConfig; valid fields: "),
+        ({"gama": 0.9}, "gama=0.9 is not a field of A2CConfig; valid fields: "),
         ({"gamma": 2.0}, "gamma=2.0 is out of range"),
         ({"gamma": "abc"}, "gamma='abc' is not a valid float"),
-        ({"seeds": 0}, "num_seeds=0 is out of range; expected >= 1"),
+        ({"seeds": 0}, "seeds=0 is out of range; expected >= 1"),
         ({"eval_episodes": 0}, "eval_episodes=0 is out of range; expected >= 1"),
         ({"preset": "fast"}, "unknown preset 'fast' for a2c; valid presets: paper"),
         ({"num_seeds": 3}, "num_seeds= is not a setting of train; use seeds="),
@@ -229,7 +229,7 @@ def test_bad_settings_raise_the_clis_one_line_errors_and_write_nothing(kwargs, m
 
 def test_cli_gives_the_same_messages(capsys):
     for argv, message in (
-        (["--set", "gama=0.9"], "unknown field 'gama' for A2CConfig; valid fields: "),
+        (["--set", "gama=0.9"], "--set gama=0.9 is not a field of A2CConfig; valid fields: "),
         (["--preset", "fast"], "unknown preset 'fast' for a2c; valid presets: paper"),
         (["--env", "Pong-v9"], "unknown environment 'Pong-v9'; valid ids: CartPole-v0"),
     ):

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from evoac.config import validate
+from evoac.config import FieldError, validate
 from evoac.envs import EvoacError
 from evoac.policy import PARAMS_FILE, Policy, TrainedRun, trained_run
 from evoac.registry import build_config, get_entry
@@ -229,8 +229,16 @@ def train(
         "max_episodes": max_episodes,
         "max_steps": max_steps,
     }
-    run, algo_config = configure(algo, run_settings, settings)
-    return train_configured(run, algo_config, out, progress=progress, overwrite=overwrite)
+    try:
+        run, algo_config = configure(algo, run_settings, settings)
+        return train_configured(run, algo_config, out, progress=progress, overwrite=overwrite)
+    except FieldError as err:  # named by train's keywords: seeds=0, not num_seeds=0
+        raise EvoacError(err.named(_keyword)) from None
+
+
+def _keyword(config_cls: type, field: str) -> str:
+    """`train`'s keyword for a config field."""
+    return RENAMED.get(field, field) if issubclass(config_cls, RunConfig) else field
 
 
 def _as_bytes(data: bytes | str) -> bytes:
