@@ -239,10 +239,19 @@ def gymnasium_twins() -> list[EnvSpec]:
 
 
 def get_env_spec(env_id: str) -> EnvSpec:
-    """Return the spec of `env_id`, or raise a one-line EvoacError listing the valid ids."""
-    if env_id not in ENV_SPECS:
-        raise EvoacError(f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_SPECS)}")
-    return ENV_SPECS[env_id]
+    """Return the spec of `env_id`, or raise a one-line EvoacError listing the valid ids.
+
+    `gymnasium/ID` is Gymnasium's `ID`, stepped on the host (`evoac.envs.host`)."""
+    if env_id in ENV_SPECS:
+        return ENV_SPECS[env_id]
+    if env_id.startswith("gymnasium/"):
+        from evoac.envs.host import gymnasium_spec  # host imports this module
+
+        return gymnasium_spec(env_id)
+    raise EvoacError(
+        f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_SPECS)}, or gymnasium/ID "
+        "for any Gymnasium env (stepped on the host)"
+    )
 
 
 def make_env(env_id: str) -> tuple[Any, Any, EnvSpec]:
