@@ -131,7 +131,15 @@ def _execute(
 
     compiled = None
     if carries is None:
-        carries, compiled, compile_s = trainer.start()
+        try:
+            carries, compiled, compile_s = trainer.start()
+        except Exception as err:  # a host env's reset, in an algorithm's initial state
+            from evoac.envs.host import host_env_failure
+
+            failure = host_env_failure(err)
+            if failure is None:
+                raise
+            raise failure from None
     elif pending():
         compiled, seconds = trainer.compile(carries)
         compile_s += seconds
@@ -154,16 +162,28 @@ def _execute(
         # the host's work does not leave the devices idle. The next call donates the carries:
         # the checkpoint and the progress bar read a host copy.
         finished = None
-        while compiled is not None and pending():
-            carries, out_chunk = compiled(carries, jnp.int32(next_block))
-            next_block += trainer.chunk_blocks
-            if finished is not None:
+        try:
+            while compiled is not None and pending():
+                carries, out_chunk = compiled(carries, jnp.int32(next_block))
+                next_block += trainer.chunk_blocks
+                if finished is not None:
+                    record(*finished)
+                    finished = None
+                snapshot = None
+                if out is not None or bar.enabled:
+                    snapshot = jax.tree.map(lambda x: np.array(rundir.to_host(x)), carries)
+                elapsed = elapsed_before + time.perf_counter() - start
+                finished = (out_chunk, snapshot, next_block, elapsed)
+        except Exception as err:
+            from evoac.envs.host import HostEnvError, host_env_failure
+
+            failure = host_env_failure(err)
+            if failure is None:
+                raise
+            if finished is not None:  # the last chunk that ran to its end: its checkpoint
                 record(*finished)
-            snapshot = None
-            if out is not None or bar.enabled:
-                snapshot = jax.tree.map(lambda x: np.array(rundir.to_host(x)), carries)
-            elapsed = elapsed_before + time.perf_counter() - start
-            finished = (out_chunk, snapshot, next_block, elapsed)
+            hint = f"; continue it with evoac train --resume {out}" if out is not None else ""
+            raise HostEnvError(f"{failure}{hint}") from None
         if finished is not None:
             record(*finished)
     wall = elapsed_before + time.perf_counter() - start
