@@ -29,6 +29,8 @@ from evoac.jax_setup import configure_jax
 
 RUN_FLAGS = {"env_id": "--env", "num_seeds": "--seeds"}
 """`evoac train` options named otherwise than their `RunConfig` field."""
+NUM_ENVS_FIELDS = {"a2c": "episodes_per_update", "ppo": "num_envs"}
+"""The config field `--num-envs` sets: the environments each seed steps side by side."""
 KEYWORD = inspect.Parameter.KEYWORD_ONLY
 
 
@@ -141,6 +143,13 @@ def train(
     strategy: Annotated[
         str | None, typer.Option(help="ES strategy, same as --set strategy=NAME (see `evoac list`)")
     ] = None,
+    num_envs: Annotated[
+        int | None,
+        typer.Option(
+            help="environments each seed steps side by side (a gymnasium/ID env: copies on the "
+            "host): same as --set num_envs=N for ppo, --set episodes_per_update=N for a2c"
+        ),
+    ] = None,
     resume: Annotated[
         Path | None,
         typer.Option(
@@ -176,6 +185,15 @@ def train(
                 f"{', '.join(_strategy_algorithms())}"
             )
         overrides["strategy"] = strategy
+    if num_envs is not None:
+        if algo not in NUM_ENVS_FIELDS:
+            raise EvoacError(
+                f"--num-envs applies to {', '.join(NUM_ENVS_FIELDS)}; {algo}'s episodes side by "
+                "side follow from its population"
+            )
+        if num_envs < 1:
+            raise EvoacError(f"--num-envs {num_envs} is not allowed; expected >= 1")
+        overrides[NUM_ENVS_FIELDS[algo]] = num_envs
     config = build_config(algo, run["preset"], overrides)
     if run["max_episodes"] is None:  # a step budget alone is not cut by a default one
         run["max_episodes"] = 0 if run["max_steps"] else entry.default_max_episodes
