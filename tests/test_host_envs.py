@@ -14,7 +14,7 @@ import pytest
 from gymnasium.envs.classic_control import CartPoleEnv
 
 from evoac.cli import main
-from evoac.envs import EvoacError, get_env_spec, make_env
+from evoac.envs import EvoacError, episode_returns, get_env_spec, make_env
 from evoac.envs.host import HostEnvError
 from evoac.registry import ALGORITHMS, build_config, get_entry
 from evoac.runner import CHECKPOINT_FILE, RunConfig, Trainer, resume, run_trainer, train
@@ -95,8 +95,6 @@ def test_the_host_path_is_deterministic_and_skips_masked_steps():
 
     def policy(obs, key):
         return jax.random.bernoulli(key).astype(jnp.int32)
-
-    from evoac.envs import episode_returns
 
     returns = jax.jit(lambda key: episode_returns(env, env_params, policy, key, spec.horizon, 5))
     first, lengths = returns(jax.random.PRNGKey(3))

@@ -46,7 +46,8 @@ import numpy as np
 from flax import struct
 from gymnax.environments import environment, spaces
 
-from evoac.envs.specs import ENV_SPECS, EnvSpec, EvoacError
+from evoac.envs import specs
+from evoac.envs.specs import EnvSpec, EvoacError
 
 PREFIX = "gymnasium/"
 """`--env gymnasium/ID` steps Gymnasium's `ID` on the host."""
@@ -60,10 +61,6 @@ class HostEnvState(struct.PyTreeNode):
     handle: jax.Array  # int32[2]: (lane, episode serial) in the pool
     truncated: jax.Array  # bool: the last step hit the time limit (and did not terminate)
     obs: jax.Array  # the last observation: where a lost episode ends (see `HostEnv.step`)
-
-
-def is_host_env_id(env_id: str) -> bool:
-    return env_id.startswith(PREFIX)
 
 
 def _make(gym_id: str) -> Any:
@@ -103,7 +100,7 @@ def gymnasium_spec(env_id: str) -> EnvSpec:
         raise EvoacError(
             f"--env {env_id}: action space {action_space} is neither Discrete nor a Box"
         )
-    twin = next((s for s in ENV_SPECS.values() if s.gymnasium_id == gym_id), None)
+    twin = next((k for k in specs.ENV_SPECS.values() if k.gymnasium_id == gym_id), None)
     if twin is not None and twin.horizon == limit:
         hit, solve = twin.threshold, twin.solve_score
     else:

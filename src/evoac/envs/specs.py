@@ -244,10 +244,10 @@ def get_env_spec(env_id: str) -> EnvSpec:
     `gymnasium/ID` is Gymnasium's `ID`, stepped on the host (`evoac.envs.host`)."""
     if env_id in ENV_SPECS:
         return ENV_SPECS[env_id]
-    if env_id.startswith("gymnasium/"):
-        from evoac.envs.host import gymnasium_spec  # host imports this module
+    from evoac.envs import host  # host imports this module
 
-        return gymnasium_spec(env_id)
+    if env_id.startswith(host.PREFIX):
+        return host.gymnasium_spec(env_id)
     raise EvoacError(
         f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_SPECS)}, or gymnasium/ID "
         "for any Gymnasium env (stepped on the host)"
