@@ -42,7 +42,8 @@ def worker_evoac(algo: str, env_id: str, num_envs: int, steps: int) -> dict:
     # Budgets of whole iterations, evaluated once at the end: the runner steps a seed's
     # iterations past its budget up to the end of their block (masked, but on the host).
     if algo == "a2c":
-        episodes = max(num_envs, steps // 25 // num_envs * num_envs)  # ~25 steps at first
+        # As it learns, episodes grow from ~20 steps to the horizon: ~100 on average.
+        episodes = max(num_envs, steps // 100 // num_envs * num_envs)
         budget = {"max_episodes": episodes, "eval_every": episodes}
     else:
         iterations = max(1, steps // (num_envs * config.num_steps))
