@@ -34,6 +34,8 @@ NO_OPTION = ("algo", "seed_ids")
 """`RunConfig` fields with no option of their own: the ALGO argument; --seeds gives both a
 count (`num_seeds`) and a list (`seed_ids`)."""
 SEEDS_HELP = "; or a comma-separated list of seeds (0,5,9; one seed: 5,)"
+NUM_ENVS_FIELDS = {"a2c": "episodes_per_update", "ppo": "num_envs"}
+"""The config field `--num-envs` sets: the environments each seed steps side by side."""
 KEYWORD = inspect.Parameter.KEYWORD_ONLY
 
 
@@ -186,6 +188,13 @@ def train(
     strategy: Annotated[
         str | None, typer.Option(help="ES strategy, same as --set strategy=NAME (see `evoac list`)")
     ] = None,
+    num_envs: Annotated[
+        int | None,
+        typer.Option(
+            help="environments each seed steps side by side (a gymnasium/ID env: copies on the "
+            "host): same as --set num_envs=N for ppo, --set episodes_per_update=N for a2c"
+        ),
+    ] = None,
     resume: Annotated[
         Path | None,
         typer.Option(
@@ -220,6 +229,15 @@ def train(
                 f"{', '.join(_strategy_algorithms())}"
             )
         overrides["strategy"] = strategy
+    if num_envs is not None:
+        if algo not in NUM_ENVS_FIELDS:
+            raise EvoacError(
+                f"--num-envs applies to {', '.join(NUM_ENVS_FIELDS)}; {algo}'s episodes side by "
+                "side follow from its population"
+            )
+        if num_envs < 1:
+            raise EvoacError(f"--num-envs={num_envs} is out of range; expected >= 1")
+        overrides[NUM_ENVS_FIELDS[algo]] = num_envs
     run_config, config = configure(algo, run, overrides)
     if out is None:
         out = Path("runs") / f"{algo}-{_path_safe(run['env_id'])}-{datetime.now():%Y%m%d-%H%M%S}"
