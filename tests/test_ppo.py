@@ -2,6 +2,7 @@
 optimiser reset a hybrid asks for, learning CartPole-v1, and a run through the runner."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -228,16 +229,17 @@ def test_presets_are_cleanrls_classic_control_defaults():
 
 
 @pytest.mark.slow
-def test_ppo_learns_cartpole_v1():
+def test_ppo_learns_cartpole_v1_over_16_seeds():
     algo = make_ppo(anneal_iterations=120)
 
     def train(key):
         init_key, key = jax.random.split(key)
         return jax.lax.scan(algo.step, algo.init(init_key), jax.random.split(key, 120))[1]
 
-    metrics = jax.jit(jax.vmap(train))(jax.random.split(jax.random.PRNGKey(0), 3))
-    late = np.asarray(metrics[algorithm.TRAIN_RETURN_MEAN])[:, -10:].mean()
-    assert late > 150, late  # a random policy's episodes last about 22 steps
+    metrics = jax.jit(jax.vmap(train))(jax.random.split(jax.random.PRNGKey(0), 16))
+    late = np.asarray(metrics[algorithm.TRAIN_RETURN_MEAN])[:, -10:].mean(1)
+    # A random policy's episodes last about 22 steps.
+    assert np.median(late) > 150 and (late > 60).all(), late
     np.testing.assert_array_equal(np.asarray(metrics[algorithm.TRAIN_STEPS]), 512)
 
 
@@ -289,3 +291,56 @@ def test_obs_norm_folds_every_rollout_observation_into_both_networks_statistics(
     for a, c in zip(jax.tree.leaves(stats), jax.tree.leaves(critic_stats), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
     assert not np.allclose(np.asarray(stats["mean"]), 0.0)
+
+
+def test_norm_reward_divides_by_the_running_std_of_each_envs_discounted_return():
+    # Gymnasium's NormalizeReward, statistics taken in a rollout at a time: a numpy loop.
+    algo = make_ppo(
+        "Pendulum-v1", horizon=30, num_envs=3, num_steps=25, num_minibatches=1, norm_reward=True
+    )
+    state = algo.init(jax.random.PRNGKey(0))
+    rollout, normalize = jax.jit(algo.rollout), jax.jit(algo.normalize_rewards)
+    running, seen = np.zeros(3), []
+    for i in range(3):
+        state, batch = rollout(state, jax.random.PRNGKey(i))
+        state, scaled = normalize(state, batch)
+        rewards = np.asarray(batch.rewards, np.float64)
+        ended = np.asarray(batch.terminated | batch.truncated)
+        for t in range(25):
+            running = running * algo.config.gamma + rewards[t]
+            seen.extend(running)
+            running[ended[t]] = 0.0
+        np.testing.assert_allclose(np.asarray(state.discounted_return), running, rtol=1e-5)
+        std = np.sqrt(np.var(seen) + 1e-8)
+        np.testing.assert_allclose(np.asarray(scaled.rewards), rewards / std, rtol=1e-4)
+        np.testing.assert_array_equal(np.asarray(scaled.ended_return), batch.ended_return)
+
+
+def test_ppo_without_a_preset_takes_its_envs_tuned_one(tmp_path, capsys):
+    from evoac import cli
+    from evoac.registry import resolve_preset
+
+    assert build_config("ppo", env_id="Pendulum-v1") == build_config("ppo", "pendulum")
+    assert build_config("ppo", env_id="CartPole-v1") == PPOConfig()
+    assert resolve_preset("ppo", "cleanrl", "Pendulum-v1") == "cleanrl"  # named: kept
+    assert resolve_preset("a2c", "paper", "Pendulum-v1") == "paper"
+    argv = ["train", "ppo", "--env", "Pendulum-v1", "--seeds", "1", "--max-steps", "2048"]
+    cli.main([*argv, "--eval-episodes", "1", "--quiet", "--out", str(tmp_path / "run")])
+    assert "training with preset pendulum, its preset for Pendulum-v1" in capsys.readouterr().err
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["preset"] == "pendulum"
+
+
+@pytest.mark.slow
+def test_ppo_learns_pendulum_v1_over_16_seeds():
+    from evoac.runner import RunConfig, train
+
+    run = RunConfig(
+        algo="ppo", env_id="Pendulum-v1", num_seeds=16, max_episodes=0, max_steps=60_000,
+        eval_every=300, early_stop=False,
+    )  # fmt: skip
+    summary = train(run, progress=False)
+    assert summary["preset"] == "pendulum"
+    final = np.array([seed["final_eval_return"] for seed in summary["per_seed"]])
+    # A random policy scores about -1200; the preset reaches about -180 by 100k steps.
+    assert np.median(final) > -400 and final.min() > -900, final

@@ -17,7 +17,9 @@ from evoac.registry import (
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_every_preset_builds_a_valid_config(name):
     entry = get_entry(name)
-    assert "paper" in entry.presets
+    # An algorithm without the paper's setting names a preset of its own for every env.
+    assert "paper" in entry.presets or set(entry.env_presets.values()) <= set(entry.presets)
+    assert "paper" in entry.presets or "*" in entry.env_presets
     for preset in entry.presets:
         config = build_config(name, preset)
         assert isinstance(config, entry.config_cls) and validate(config) is config

@@ -30,7 +30,7 @@ import numpy as np
 from evoac.config import FieldError, validate
 from evoac.envs import EvoacError
 from evoac.policy import PARAMS_FILE, Policy, TrainedRun, trained_run
-from evoac.registry import build_config, get_entry
+from evoac.registry import build_config, get_entry, resolve_preset
 from evoac.runner import (
     RUN_FILES,
     RunConfig,
@@ -170,8 +170,9 @@ def configure(
         settings["seed_ids"] = tuple(settings.pop("num_seeds"))
     if settings.get("max_episodes") is None:  # a step budget alone is not cut by a default one
         settings["max_episodes"] = 0 if settings.get("max_steps") else entry.default_max_episodes
-    preset = settings.get("preset", RunConfig.preset)
-    algo_config = build_config(algo, preset, dict(overrides or {}))
+    env_id = settings.get("env_id", RunConfig.env_id)
+    settings["preset"] = resolve_preset(algo, settings.get("preset", RunConfig.preset), env_id)
+    algo_config = build_config(algo, settings["preset"], dict(overrides or {}))
     return validate(RunConfig(algo=algo, **settings)), algo_config
 
 

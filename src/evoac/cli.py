@@ -239,6 +239,12 @@ def train(
             raise EvoacError(f"--num-envs={num_envs} is out of range; expected >= 1")
         overrides[NUM_ENVS_FIELDS[algo]] = num_envs
     run_config, config = configure(algo, run, overrides)
+    if run_config.preset != run["preset"]:
+        print(
+            f"{algo} has no {run['preset']} preset: training with preset {run_config.preset}, "
+            f"its preset for {run_config.env_id} (`evoac list`)",
+            file=sys.stderr,
+        )
     if out is None:
         out = Path("runs") / f"{algo}-{_path_safe(run['env_id'])}-{datetime.now():%Y%m%d-%H%M%S}"
     with _resume_hint_on_ctrl_c(out):

@@ -77,6 +77,11 @@ class PPOConfig(ActionSettings, ObsNormSettings):
     ent_coef: float = option(0.01, "weight of the entropy bonus", low=0.0)
     vf_coef: float = option(0.5, "weight of the value loss", low=0.0, low_open=True)
     max_grad_norm: float = option(0.5, "global gradient-norm clip (0: no clip)", low=0.0)
+    norm_reward: bool = option(
+        False,
+        "scale the update's rewards by the running std of each env's discounted return "
+        "(Gymnasium's NormalizeReward); returns reported stay raw",
+    )
 
 
 class PPOState(struct.PyTreeNode):
@@ -89,6 +94,8 @@ class PPOState(struct.PyTreeNode):
     episode_return: jax.Array  # [num_envs]: return so far of each running episode
     last_return: jax.Array  # [num_envs]: return of each env's last finished episode
     finished_any: jax.Array  # [num_envs] bool: whether `last_return` holds one
+    discounted_return: jax.Array  # [num_envs]: norm_reward's running discounted return
+    return_stats: Any  # norm_reward: running moments of `discounted_return` (one column)
 
 
 class Rollout(struct.PyTreeNode):
@@ -209,6 +216,8 @@ class PPO:
             episode_return=zeros,
             last_return=zeros,
             finished_any=jnp.zeros((self.config.num_envs,), bool),
+            discounted_return=zeros,
+            return_stats=exploration.obs_stats_init(1),
         )
 
     def policy_params(self, state: PPOState) -> Any:
@@ -313,6 +322,26 @@ class PPO:
         }
         return state, metrics
 
+    def normalize_rewards(self, state: PPOState, batch: Rollout) -> tuple[PPOState, Rollout]:
+        """norm_reward: the batch's rewards over the running std of the discounted return.
+
+        As Gymnasium's `NormalizeReward`, except that the statistics take in a whole rollout
+        before it is scaled, and a truncation, not only a termination, starts a new return.
+        """
+
+        def accumulate(running, step):
+            reward, ended = step
+            running = running * self.config.gamma + reward
+            return jnp.where(ended, 0.0, running), running
+
+        ended = batch.terminated | batch.truncated
+        running, returns = jax.lax.scan(accumulate, state.discounted_return, (batch.rewards, ended))
+        moments = exploration.batch_moments(returns[..., None], jnp.ones(returns.shape, bool))
+        stats = exploration.update_obs_stats(state.return_stats, moments)
+        scale = jax.lax.rsqrt(stats["var"][0] + 1e-8)
+        state = state.replace(discounted_return=running, return_stats=stats)
+        return state, batch.replace(rewards=batch.rewards * scale)
+
     # ---- update -----------------------------------------------------------------------------
 
     def loss(self, params: dict, minibatch: dict) -> tuple[jax.Array, dict]:
@@ -391,7 +420,10 @@ class PPO:
         rollout_key, update_key = jax.random.split(key)
         stats = exploration.get_obs_stats(state.actor_params)
         state, batch = self.rollout(state, rollout_key)
-        state, metrics = self.update(state, batch, update_key)
+        update_batch = batch
+        if self.config.norm_reward:
+            state, update_batch = self.normalize_rewards(state, batch)
+        state, metrics = self.update(state, update_batch, update_key)
         if self.config.obs_norm:  # the update used the statistics the rollout was sampled with
             moments = exploration.batch_moments(batch.obs, jnp.ones(batch.obs.shape[:-1], bool))
             state = self.with_obs_stats(state, exploration.update_obs_stats(stats, moments))

@@ -41,6 +41,9 @@ class AlgorithmEntry:
     candidate_action_field: str | None = None
     """The boolean config field that makes the episodes which choose between candidates (ES
     candidates, E-A2C's selection episodes) act greedily; None: every episode samples."""
+    env_presets: dict[str, str] = field(default_factory=dict)
+    """For an algorithm with no `paper` preset: the preset `paper` stands for on each env id
+    (`"*"`: every other env)."""
 
 
 ALGORITHMS: dict[str, AlgorithmEntry] = {}
@@ -80,6 +83,26 @@ _PENDULUM_A2C_TEXT = (
 )
 
 
+# Tuned on seeds 1000-1015 at 200k steps (scripts/sweeps/ppo-pendulum.md): CleanRL's settings
+# end near -1100 there.
+_PENDULUM_PPO = {
+    "num_steps": 512,
+    "learning_rate": 0.002,
+    "anneal_lr": False,
+    "gamma": 0.95,
+    "update_epochs": 5,
+    "clip_vloss": False,
+    "ent_coef": 0.0,
+    "norm_reward": True,
+    "actor_hidden": (32, 32),
+    "critic_hidden": (32, 32),
+}
+_PENDULUM_PPO_TEXT = (
+    "Pendulum-v1: 4 envs x 512 steps, 5 epochs x 4 minibatches, Adam 0.002, gamma 0.95, "
+    "rewards scaled by the return's std, no entropy bonus or value clipping, 32x32 tanh"
+)
+
+
 def register(entry: AlgorithmEntry) -> AlgorithmEntry:
     ALGORITHMS[entry.name] = entry
     return entry
@@ -106,13 +129,14 @@ register(
         description="proximal policy optimisation, CleanRL's classic-control settings",
         config_cls=PPOConfig,
         build=PPO,
-        # No paper setting exists: `paper` (the runner's default preset) is CleanRL's too.
-        presets={"cleanrl": {}, "paper": {}},
+        presets={"cleanrl": {}, "pendulum": _PENDULUM_PPO},
         preset_descriptions={
             "cleanrl": "4 envs x 128 steps, 4 epochs x 4 minibatches, Adam 2.5e-4 annealed, "
-            "clip 0.2, GAE 0.95, 64x64 tanh (CleanRL ppo.py)",
-            "paper": "the cleanrl preset (the paper has no PPO)",
+            "clip 0.2, GAE 0.95, 64x64 tanh (CleanRL ppo.py); the default but on Pendulum-v1",
+            "pendulum": f"{_PENDULUM_PPO_TEXT}; the default there",
         },
+        # The paper has no PPO: a run that names no preset gets its env's.
+        env_presets={"Pendulum-v1": "pendulum", "*": "cleanrl"},
         # About 1000 iterations (512k steps, CleanRL's 500k) on CartPole-v1, where an
         # iteration counts as max(1, 512 // horizon) = 1 episode in the runner's budget.
         default_max_episodes=1000,
@@ -259,9 +283,25 @@ def get_entry(algo: str) -> AlgorithmEntry:
     return ALGORITHMS[algo]
 
 
-def build_config(algo: str, preset: str = "paper", overrides: dict[str, Any] | None = None) -> Any:
-    """The config of `algo` under `preset`, with `overrides` (strings are parsed) applied."""
+def resolve_preset(algo: str, preset: str, env_id: str | None = None) -> str:
+    """The preset a run of `algo` on `env_id` asking for `preset` gets: `preset` itself, but
+    `paper` for an algorithm the paper has no setting of (ppo) is its env's tuned preset."""
     entry = get_entry(algo)
+    if preset != "paper" or preset in entry.presets:
+        return preset
+    return entry.env_presets.get(env_id or "", entry.env_presets["*"])
+
+
+def build_config(
+    algo: str,
+    preset: str = "paper",
+    overrides: dict[str, Any] | None = None,
+    env_id: str | None = None,
+) -> Any:
+    """The config of `algo` under `preset` (`resolve_preset` on `env_id`), with `overrides`
+    (strings are parsed) applied."""
+    entry = get_entry(algo)
+    preset = resolve_preset(algo, preset, env_id)
     if preset not in entry.presets:
         raise EvoacError(
             f"unknown preset {preset!r} for {algo}; valid presets: {', '.join(entry.presets)}"

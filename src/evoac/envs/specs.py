@@ -402,7 +402,7 @@ def get_env_spec(env_id: str) -> EnvSpec:
     if spec is None:
         raise EvoacError(
             f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_SPECS)}, "
-            "gymnasium/ID for any Gymnasium env (stepped on the host), or "
+            "gymnasium/ID for any Gymnasium env stepped on the host, or "
             "package.module:make for your own JAX env"
         )
     return spec

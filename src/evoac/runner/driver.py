@@ -3,6 +3,7 @@ and `train_in_memory` (no run directory)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -14,7 +15,7 @@ import numpy as np
 
 from evoac.config import validate
 from evoac.envs import EvoacError
-from evoac.registry import build_config
+from evoac.registry import build_config, resolve_preset
 from evoac.runner import rundir
 from evoac.runner.compile import Trainer
 from evoac.runner.history import History
@@ -45,6 +46,8 @@ def train(
 
 
 def _trainer(run: RunConfig, algo_config: Any | None) -> Trainer:
+    # The preset on record is the one trained: ppo's `paper` is its env's own.
+    run = dataclasses.replace(run, preset=resolve_preset(run.algo, run.preset, run.env_id))
     if algo_config is None:
         algo_config = build_config(run.algo, run.preset)
     return Trainer(run, validate(algo_config))

@@ -28,7 +28,9 @@ class RunConfig:
 
     algo: str = option("a2c", "algorithm name")
     env_id: str = option("CartPole-v0", "environment id")
-    preset: str = option("paper", "named configuration of the algorithm")
+    preset: str = option(
+        "paper", "named configuration of the algorithm (ppo, with no paper preset: its env's)"
+    )
     seed: int = option(0, "first seed of a count of seeds (the seeds are seed, seed+1, ...)", low=0)
     num_seeds: int = option(10, "number of seeds trained at once", low=1)
     seed_ids: tuple[int, ...] = option(
