@@ -149,6 +149,17 @@ def train(
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="replace the run already in --out")] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+    log: Annotated[
+        str | None,
+        typer.Option(
+            metavar="tensorboard|wandb",
+            help="also log per-iteration metrics to OUT/tensorboard or OUT/wandb (both: "
+            "comma-separated; extra log); --resume logs on as the run did",
+        ),
+    ] = None,
+    log_per_seed: Annotated[
+        bool, typer.Option(help="with --log: every seed's metrics too, not only over seeds")
+    ] = False,
     **run: Any,
 ) -> None:
     """Train SEEDS seeds of ALGO at once and write the results directory.
@@ -161,6 +172,7 @@ def train(
     from evoac.registry import build_config, get_entry
     from evoac.runner import RunConfig
     from evoac.runner import train as run_training
+    from evoac.runner.loggers import LogSettings
 
     if resume is not None:
         _resume(ctx, resume, quiet)
@@ -182,7 +194,12 @@ def train(
     if out is None:
         out = Path("runs") / f"{algo}-{run['env_id']}-{datetime.now():%Y%m%d-%H%M%S}"
     summary = run_training(
-        RunConfig(algo=algo, **run), config, out=out, progress=not quiet, overwrite=overwrite
+        RunConfig(algo=algo, **run),
+        config,
+        out=out,
+        progress=not quiet,
+        overwrite=overwrite,
+        log=LogSettings.parse(log, log_per_seed),
     )
     _print_summary(summary, out)
 

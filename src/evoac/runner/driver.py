@@ -16,7 +16,8 @@ from evoac.envs import EvoacError
 from evoac.registry import build_config
 from evoac.runner import rundir
 from evoac.runner.compile import Trainer
-from evoac.runner.history import History
+from evoac.runner.history import CurvesFile, History
+from evoac.runner.loggers import LogSettings, RunLogger
 from evoac.runner.plan import RunConfig
 from evoac.runner.program import SeedCarry
 from evoac.runner.progress import RunProgress
@@ -31,19 +32,25 @@ def train(
     *,
     overwrite: bool = False,
     resume: bool = False,
+    log: LogSettings | None = None,
 ) -> dict:
     """Train `run.num_seeds` seeds; write the results into `out` if given; return the summary.
 
     An `out` holding another run is refused unless `overwrite` (replace it) or `resume`
-    (continue it when its settings are these; a finished one is returned as it is).
+    (continue it when its settings are these; a finished one is returned as it is). `log`
+    also writes per-iteration metrics to TensorBoard or W&B (`runner.loggers`) in `out`.
     Everything is validated before anything is written.
     """
     start = time.perf_counter()
     if algo_config is None:
         algo_config = build_config(run.algo, run.preset)
     validate(algo_config)
+    if log is not None:
+        log.check(out)
     trainer = Trainer(run, algo_config)
-    return run_trainer(trainer, out, progress, overwrite=overwrite, resume=resume, start=start)
+    return run_trainer(
+        trainer, out, progress, overwrite=overwrite, resume=resume, start=start, log=log
+    )
 
 
 def run_trainer(
@@ -54,12 +61,16 @@ def run_trainer(
     overwrite: bool = False,
     resume: bool = False,
     start: float | None = None,
+    log: LogSettings | None = None,
 ) -> dict:
     """`train` for a `Trainer` built by the caller (e.g. a subclass); same arguments."""
     start = time.perf_counter() if start is None else start
     if overwrite and resume:
         raise EvoacError("--overwrite and --resume exclude each other; pick one")
     record = rundir.config_record(trainer.run, trainer.algo_config)
+    if log is not None and log.backends:
+        log.check(out)
+        record["logging"] = log.to_record()  # so that --resume logs on (not a setting)
     if out is None:
         return _execute(trainer, None, record, progress, start)
     out = Path(out)
@@ -73,7 +84,8 @@ def run_trainer(
                 )
             if status.finished:
                 return status.summary
-            return _execute(trainer, out, status.record, progress, start, from_checkpoint=True)
+            kept = status.record | {k: v for k, v in record.items() if k == "logging"}
+            return _execute(trainer, out, kept, progress, start, from_checkpoint=True)
     rundir.check_out_dir(out, overwrite)
     rundir.prepare_out_dir(out)
     with rundir.lock_run_dir(out, "--out"):
@@ -94,6 +106,7 @@ def resume(out: Path, progress: Any = True) -> dict:
     status = rundir.inspect_run(Path(out))
     if status.finished:
         return status.summary
+    LogSettings.from_record(status.record).check(status.out)
     with rundir.lock_run_dir(status.out, "--resume"):
         status = rundir.inspect_run(
             status.out
@@ -130,23 +143,39 @@ def _execute(
         return next_block < trainer.total_blocks and bool(trainer.training_on_host(carries).any())
 
     compiled = None
-    if carries is None:
-        carries, compiled, compile_s = trainer.start()
-    elif pending():
-        compiled, seconds = trainer.compile(carries)
-        compile_s += seconds
-    with RunProgress(progress, trainer) as bar:
+    curves = CurvesFile(trainer.entry.generational)
+    first_iteration = int(history.columns["iteration"].max()) + 1 if len(history) else 1
+    log = LogSettings.from_record(record)
+    with (
+        RunLogger(log, out, record, first_iteration) as logger,  # opened first: fails fast
+        RunProgress(progress, trainer) as bar,
+    ):
+        if carries is None:
+            carries, compiled, compile_s = trainer.start()
+        elif pending():
+            compiled, seconds = trainer.compile(carries)
+            compile_s += seconds
         if len(history):
             bar.update(trainer, carries, history)
+        logged_until = elapsed_before + time.perf_counter() - start
 
-        def record(out_chunk: dict, snapshot: SeedCarry | None, block: int, elapsed: float) -> None:
-            history.add_chunk(
+        def record_chunk(
+            out_chunk: dict, snapshot: SeedCarry | None, block: int, elapsed: float
+        ) -> None:
+            nonlocal logged_until
+            rows = history.add_chunk(
                 trainer.seeds, out_chunk, trainer.spec.threshold, trainer.episode_sources
             )
+            # Logged before the checkpoint: a kill between the two makes the resumed run log
+            # the chunk again (the logger drops the first copy), never skip it.
+            logger.log_chunk(rows, elapsed - logged_until)
+            logged_until = elapsed
             if out is not None:
                 rundir.save_checkpoint(
                     out, trainer, snapshot, history, block, digest, elapsed, compile_s, resumes
                 )
+                partial = _partial_summary(trainer, snapshot, history, block, elapsed, compile_s)
+                rundir.save_progress(out, curves, history, partial | {"resumes": resumes})
             if snapshot is not None:
                 bar.update(trainer, snapshot, history)
 
@@ -158,17 +187,41 @@ def _execute(
             carries, out_chunk = compiled(carries, jnp.int32(next_block))
             next_block += trainer.chunk_blocks
             if finished is not None:
-                record(*finished)
+                record_chunk(*finished)
             snapshot = None
             if out is not None or bar.enabled:
                 snapshot = jax.tree.map(lambda x: np.array(rundir.to_host(x)), carries)
             elapsed = elapsed_before + time.perf_counter() - start
             finished = (out_chunk, snapshot, next_block, elapsed)
         if finished is not None:
-            record(*finished)
+            record_chunk(*finished)
     wall = elapsed_before + time.perf_counter() - start
     summary = build_summary(trainer, carries, history, wall, compile_s)
     summary["resumes"] = resumes
     if out is not None:
-        rundir.save_results(out, trainer, carries, history, summary)
+        rundir.save_results(out, trainer, carries, history, summary, curves)
     return summary
+
+
+def _partial_summary(
+    trainer: Trainer,
+    carries: SeedCarry,
+    history: History,
+    next_block: int,
+    elapsed: float,
+    compile_s: float,
+) -> dict:
+    """summary.partial.json: summary.json of the run so far, with `"partial": true`, the
+    evaluation blocks done, and the seeds still training marked `"status": "training"`."""
+    summary = build_summary(trainer, carries, history, elapsed, compile_s)
+    training = trainer.training_on_host(carries)
+    for entry, still in zip(summary["per_seed"], training.tolist(), strict=True):
+        if still:
+            entry["status"] = "training"
+    return {
+        "partial": True,
+        "blocks_done": int(next_block),
+        "total_blocks": int(trainer.total_blocks),
+        "seeds_training": int(training.sum()),
+        **summary,
+    }

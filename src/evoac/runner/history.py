@@ -75,8 +75,9 @@ class History:
 
     def add_chunk(
         self, seeds: list[int], out: dict, threshold: float, sources: tuple[str, ...] = ()
-    ) -> None:
-        """Append the records of one chunk (arrays `[blocks, seeds, iterations per block]`).
+    ) -> dict[str, np.ndarray]:
+        """Append the records of one chunk (arrays `[blocks, seeds, iterations per block]`);
+        return its new rows, with the algorithm's own metrics (`losses/...`) as columns too.
 
         `sources` names the bits of the `hit_sources` records (`Trainer.episode_sources`)."""
         its = {name: np.asarray(value) for name, value in out["iterations"].items()}
@@ -96,10 +97,13 @@ class History:
             **{name: its[name] for name in ROW_COLUMNS if name in its},  # the iteration records
             "eval_return_mean": on_rows(out["eval_return"]),
             "confirm_return_mean": on_rows(out["confirm_return"]),
+            **{name: value for name, value in its.items() if "/" in name},  # reported metrics
         }
         keep = active.ravel()
         new = {
-            name: np.ravel(value)[keep].astype(self.columns[name].dtype)
+            name: np.ravel(value)[keep].astype(
+                self.columns[name].dtype if name in self.columns else np.float64
+            )
             for name, value in chunk.items()
         }
         hit_rows = np.flatnonzero(new["return_max"] >= threshold)
@@ -123,6 +127,7 @@ class History:
         self.columns = {
             name: np.concatenate([self.columns[name], new[name]]) for name in ROW_COLUMNS
         }
+        return new
 
     def mark_solved(self, seed: int, solve_score: float) -> None:
         """Solved at the first evaluation that reached `solve_score`, and its confirmation too
@@ -153,22 +158,40 @@ class History:
         }
 
 
+class CurvesFile:
+    """curves.csv of a growing history, each row formatted once: the run rewrites the file at
+    every checkpoint, and formatting all of a 100-seed run's rows each time would cost more
+    than the chunk (about half a second per 100,000 rows)."""
+
+    def __init__(self, generational: bool = False):
+        self.columns = CURVE_COLUMNS
+        if generational:  # one iteration is one generation
+            self.columns = (*CURVE_COLUMNS[:2], "generation", *CURVE_COLUMNS[2:])
+        self.lines: list[str] = []  # in the history's row order
+
+    def text(self, history: History) -> str:
+        """curves.csv: one row per seed and iteration, sorted; empty where no evaluation was."""
+        c = history.columns
+        done = len(self.lines)
+        if len(history) < done:
+            raise ValueError("the history lost rows since curves.csv was last written")
+        new = slice(done, len(history))
+
+        def cells(name: str) -> list:
+            values = c["iteration" if name == "generation" else name][new].tolist()
+            if name in _FLOAT_COLUMNS:
+                return ["" if v != v else v for v in values]
+            return values
+
+        buffer = io.StringIO()
+        csv.writer(buffer, lineterminator="\n").writerows(
+            zip(*(cells(name) for name in self.columns), strict=True)
+        )
+        self.lines += buffer.getvalue().splitlines(keepends=True)
+        order = np.lexsort((c["iteration"], c["seed"])).tolist()
+        return ",".join(self.columns) + "\n" + "".join([self.lines[i] for i in order])
+
+
 def curves_csv(history: History, generational: bool = False) -> str:
-    """curves.csv: one row per seed and iteration, sorted; empty where no evaluation was."""
-    columns = CURVE_COLUMNS
-    if generational:  # one iteration is one generation
-        columns = (*CURVE_COLUMNS[:2], "generation", *CURVE_COLUMNS[2:])
-    c = history.columns
-    order = np.lexsort((c["iteration"], c["seed"]))
-
-    def cells(name: str) -> list:
-        values = c["iteration" if name == "generation" else name][order].tolist()
-        if name in _FLOAT_COLUMNS:
-            return ["" if v != v else v for v in values]
-        return values
-
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
-    writer.writerows(zip(*(cells(name) for name in columns), strict=True))
-    return buffer.getvalue()
+    """curves.csv of `history` (see `CurvesFile`)."""
+    return CurvesFile(generational).text(history)

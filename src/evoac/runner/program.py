@@ -44,6 +44,12 @@ class SeedCarry(struct.PyTreeNode):
     diverged_iteration: jax.Array  # numbered as in curves.csv (from 1); -1 if not diverged
 
 
+def reported_metrics(metrics: dict) -> dict:
+    """The scalar metrics an algorithm reports for people (`losses/...`, `es/...`): all but
+    the `train/...` ones, which the iteration records hold under their own names."""
+    return {k: v for k, v in metrics.items() if not k.startswith("train/") and jnp.ndim(v) == 0}
+
+
 def _all_finite(tree: Any) -> jax.Array:
     leaves = [
         jnp.all(jnp.isfinite(x))
@@ -152,6 +158,7 @@ class Program:
             "iteration_episodes": episodes,
             "iteration_steps": steps,
             "hit_sources": jnp.where(active, hit_sources, 0),
+            **reported_metrics(metrics),  # for the loggers (`runner.loggers`), not the history
         }
         return carry, record
 

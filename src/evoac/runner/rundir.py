@@ -1,12 +1,14 @@
 """A run directory: its files, written atomically, its lock, its checkpoint, and the checks
 that a directory can take a new run or continue the one it holds.
 
-A run directory is written in this order: config.json, then checkpoint.msgpack after every
-chunk (replaced atomically), then policy_params.msgpack, curves.csv and last summary.json.
-So a directory with summary.json is finished, one with a checkpoint continues from it, and
-one with only config.json starts again from the beginning; a kill at any moment leaves one
-of these three states, and resuming replays the missing chunks exactly (iteration keys are
-`fold_in(train_key, iteration)`, block keys `fold_in(eval_key, block)`).
+A run directory is written in this order: config.json, then after every chunk
+checkpoint.msgpack, curves.csv so far and summary.partial.json (each replaced atomically),
+then policy_params.msgpack, the final curves.csv and last summary.json (summary.partial.json
+is then removed). So a directory with summary.json is finished, one with a checkpoint
+continues from it, and one with only config.json starts again from the beginning; a kill at
+any moment leaves one of these three states, and resuming replays the missing chunks exactly
+(iteration keys are `fold_in(train_key, iteration)`, block keys `fold_in(eval_key, block)`).
+A running or killed run can be read from curves.csv and summary.partial.json meanwhile.
 """
 
 from __future__ import annotations
@@ -31,17 +33,20 @@ from evoac.config import from_dict, to_dict
 from evoac.envs import EvoacError
 from evoac.registry import get_entry
 from evoac.runner.compile import Trainer
-from evoac.runner.history import ROW_COLUMNS, History, curves_csv, empty_columns
+from evoac.runner.history import ROW_COLUMNS, CurvesFile, History, empty_columns
 from evoac.runner.plan import RunConfig
 from evoac.runner.program import SeedCarry
 
 CHECKPOINT_FILE = "checkpoint.msgpack"
 CHECKPOINT_FORMAT = "evoac-checkpoint/3"
+PARTIAL_SUMMARY_FILE = "summary.partial.json"
+"""summary.json of a run so far, rewritten at every checkpoint: `"partial": true`."""
 RUN_FILES = (
     "summary.json",  # first: removing it first means a half-removed run never looks finished
     "config.json",
     CHECKPOINT_FILE,
     "curves.csv",
+    PARTIAL_SUMMARY_FILE,
     "policy_params.msgpack",
     "eval.json",
 )
@@ -357,11 +362,26 @@ def load_checkpoint(
     )
 
 
+def save_progress(out: Path, curves: CurvesFile, history: History, partial: dict) -> None:
+    """Write what a running run has so far: curves.csv and summary.partial.json."""
+    atomic_write(out / "curves.csv", curves.text(history))
+    atomic_write(out / PARTIAL_SUMMARY_FILE, json.dumps(partial, indent=2))
+
+
 def save_results(
-    out: Path, trainer: Trainer, carries: SeedCarry, history: History, summary: dict
+    out: Path,
+    trainer: Trainer,
+    carries: SeedCarry,
+    history: History,
+    summary: dict,
+    curves: CurvesFile | None = None,
 ) -> None:
-    """Write the results of a finished run: policy_params.msgpack, curves.csv, summary.json."""
+    """Write the results of a finished run: policy_params.msgpack, curves.csv, summary.json.
+
+    `curves` is the `CurvesFile` the run kept (its rows already formatted), if any."""
     policy = jax.vmap(trainer.algorithm.policy_params)(carries.algo_state)
     atomic_write(out / "policy_params.msgpack", serialization.to_bytes(jax.device_get(policy)))
-    atomic_write(out / "curves.csv", curves_csv(history, trainer.entry.generational))
+    curves = curves or CurvesFile(trainer.entry.generational)
+    atomic_write(out / "curves.csv", curves.text(history))
     atomic_write(out / "summary.json", json.dumps(summary, indent=2))
+    (out / PARTIAL_SUMMARY_FILE).unlink(missing_ok=True)
