@@ -129,22 +129,25 @@ class History:
         }
         return new
 
-    def mark_solved(self, seed: int, solve_score: float) -> None:
-        """Solved at the first evaluation that reached `solve_score`, and its confirmation too
-        (a NaN confirmation: none was asked for)."""
+    def mark_solved(self, seeds: int | list[int], solve_score: float) -> None:
+        """Each of `seeds` (one or a list) solved at its first evaluation that reached
+        `solve_score`, and its confirmation too (a NaN confirmation: none was asked for).
+
+        One pass over the rows for all seeds: the runner marks them at every checkpoint."""
         c = self.columns
         confirm = c["confirm_return_mean"]
         passed = (
-            (c["seed"] == seed)
+            np.isin(c["seed"], seeds)
             & (c["eval_return_mean"] >= solve_score)
             & (np.isnan(confirm) | (confirm >= solve_score))
         )
-        rows = np.flatnonzero(passed)
-        if rows.size:
-            self.solved[seed] = int(c["train_episodes"][rows[0]])
+        rows = np.flatnonzero(passed)  # a seed's rows are in the order of its iterations
+        passed_seeds, first = np.unique(c["seed"][rows], return_index=True)
+        for seed, row in zip(passed_seeds.tolist(), rows[first].tolist(), strict=True):
+            self.solved[seed] = int(c["train_episodes"][row])
             self.solved_detail[seed] = {
-                "iteration": int(c["iteration"][rows[0]]),
-                "steps": int(c["train_steps"][rows[0]]),
+                "iteration": int(c["iteration"][row]),
+                "steps": int(c["train_steps"][row]),
             }
 
     def latest(self, count: int) -> dict[int, dict[str, float]]:
@@ -161,21 +164,26 @@ class History:
 class CurvesFile:
     """curves.csv of a growing history, each row formatted once: the run rewrites the file at
     every checkpoint, and formatting all of a 100-seed run's rows each time would cost more
-    than the chunk (about half a second per 100,000 rows)."""
+    than the chunk (about half a second per 100,000 rows).
+
+    Rows added to the history between two `text` calls must come after the earlier rows of
+    their seed, in iterations, as the runner's chunks do."""
 
     def __init__(self, generational: bool = False):
         self.columns = CURVE_COLUMNS
         if generational:  # one iteration is one generation
             self.columns = (*CURVE_COLUMNS[:2], "generation", *CURVE_COLUMNS[2:])
-        self.lines: list[str] = []  # in the history's row order
+        self.rows_done = 0
+        self.seed_lines: dict[int, str] = {}  # each seed's formatted rows, in iterations
 
     def text(self, history: History) -> str:
         """curves.csv: one row per seed and iteration, sorted; empty where no evaluation was."""
         c = history.columns
-        done = len(self.lines)
-        if len(history) < done:
+        if len(history) < self.rows_done:
             raise ValueError("the history lost rows since curves.csv was last written")
-        new = slice(done, len(history))
+        new = np.arange(self.rows_done, len(history))
+        new = new[np.lexsort((c["iteration"][new], c["seed"][new]))]
+        self.rows_done = len(history)
 
         def cells(name: str) -> list:
             values = c["iteration" if name == "generation" else name][new].tolist()
@@ -187,9 +195,13 @@ class CurvesFile:
         csv.writer(buffer, lineterminator="\n").writerows(
             zip(*(cells(name) for name in self.columns), strict=True)
         )
-        self.lines += buffer.getvalue().splitlines(keepends=True)
-        order = np.lexsort((c["iteration"], c["seed"])).tolist()
-        return ",".join(self.columns) + "\n" + "".join([self.lines[i] for i in order])
+        lines = buffer.getvalue().splitlines(keepends=True)
+        seeds, starts = np.unique(c["seed"][new], return_index=True)
+        ends = [*starts[1:].tolist(), len(lines)][: len(starts)]
+        for seed, start, end in zip(seeds.tolist(), starts.tolist(), ends, strict=True):
+            self.seed_lines[seed] = self.seed_lines.get(seed, "") + "".join(lines[start:end])
+        body = "".join(self.seed_lines[seed] for seed in sorted(self.seed_lines))
+        return ",".join(self.columns) + "\n" + body
 
 
 def curves_csv(history: History, generational: bool = False) -> str:

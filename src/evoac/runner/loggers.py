@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import hashlib
 import os
+import socket
+import struct
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -109,16 +112,18 @@ def iteration_scalars(rows: dict[str, np.ndarray], per_seed: bool = False) -> di
         found = values[present]
         columns = {tag: np.nanmean(found, axis=1)}
         if quartiles:
-            q25, q75 = np.nanquantile(found, [0.25, 0.75], axis=1)
+            q25, q75 = _row_quantiles(found, (0.25, 0.75))
             columns |= {f"{tag}_q25": q25, f"{tag}_q75": q75}
         at = [steps[i] for i in np.flatnonzero(present)]
         for name, column in columns.items():
             for step, value in zip(at, column.tolist(), strict=True):
                 scalars[step][name] = value
         if per_seed:
-            for s, seed in enumerate(seeds.tolist()):
-                for i in np.flatnonzero(~np.isnan(values[:, s])).tolist():
-                    scalars[steps[i]][f"seed_{seed}/{tag}"] = float(values[i, s])
+            names = np.array([f"seed_{seed}/{tag}" for seed in seeds.tolist()], dtype=object)
+            for i in np.flatnonzero(present).tolist():
+                has = ~np.isnan(values[i])
+                found = zip(names[has].tolist(), values[i, has].tolist(), strict=True)
+                scalars[steps[i]].update(found)
 
     reported = sorted(name for name in rows if "/" in name)
     for column, tag in (*_QUARTILE_TAGS.items(), *((name, name) for name in reported)):
@@ -128,6 +133,22 @@ def iteration_scalars(rows: dict[str, np.ndarray], per_seed: bool = False) -> di
     for step, count in zip(steps, np.bincount(row_iteration).tolist(), strict=True):
         scalars[step]["charts/seeds_training"] = count
     return scalars
+
+
+def _row_quantiles(values: np.ndarray, qs: tuple[float, ...]) -> list[np.ndarray]:
+    """`np.nanquantile(values, q, axis=1)` (linear interpolation) for rows with a value each,
+    without its Python loop over rows."""
+    ordered = np.sort(values, axis=1)  # NaN last
+    count = (~np.isnan(values)).sum(axis=1)
+    found = []
+    for q in qs:
+        position = q * (count - 1)
+        below = np.floor(position).astype(np.int64)
+        above = np.minimum(below + 1, count - 1)
+        low = np.take_along_axis(ordered, below[:, None], axis=1)[:, 0]
+        high = np.take_along_axis(ordered, above[:, None], axis=1)[:, 0]
+        found.append(low + (high - low) * (position - below))
+    return found
 
 
 class RunLogger:
@@ -181,30 +202,44 @@ class RunLogger:
 
 
 class _TensorBoard:
-    """Event files in `logdir` (tensorboardX), one event per iteration holding all its tags."""
+    """An event file in `logdir`, written synchronously in TensorBoard's record format (the
+    protos and checksum of tensorboardX): one event per iteration holding all its tags, handed
+    to the OS when `write` returns, so that a running or killed run's file holds every chunk
+    logged. (tensorboardX's writers queue events to a thread and fsync at every flush.)"""
 
     def __init__(self, logdir: Path, first_iteration: int):
-        from tensorboardX import FileWriter
         from tensorboardX.proto.event_pb2 import Event, SessionLog
         from tensorboardX.proto.summary_pb2 import Summary
+        from tensorboardX.record_writer import masked_crc32c
 
-        self.Event, self.Summary = Event, Summary
-        self.writer = FileWriter(str(logdir), max_queue=1000, flush_secs=30)
-        # TensorBoard's readers drop earlier events from this step on (as SummaryWriter's
-        # purge_step does).
-        self.writer.add_event(Event(step=first_iteration, file_version="brain.Event:2"))
+        self.Event, self.Summary, self.crc = Event, Summary, masked_crc32c
+        logdir.mkdir(parents=True, exist_ok=True)
+        # Readers order a directory's files by name: the second, then the nanoseconds.
+        now = time.time_ns()
+        name = f"events.out.tfevents.{now // 10**9}.{socket.gethostname()}.{now}"
+        self.file = open(logdir / name, "ab")  # noqa: SIM115 (closed by `close`)
+        self._write(Event(wall_time=now / 1e9, file_version="brain.Event:2"))
+        # TensorBoard's readers drop earlier events from this step on (SummaryWriter's
+        # purge_step).
         start = SessionLog(status=SessionLog.START)
-        self.writer.add_event(Event(step=first_iteration, session_log=start))
+        self._write(Event(step=first_iteration, wall_time=now / 1e9, session_log=start))
+        self.file.flush()
+
+    def _write(self, event: Any) -> None:
+        data = event.SerializeToString()
+        header = struct.pack("<Q", len(data))
+        crc = struct.pack("<I", self.crc(header)), struct.pack("<I", self.crc(data))
+        self.file.write(header + crc[0] + data + crc[1])
 
     def write(self, scalars: dict[int, dict]) -> None:
-        Value = self.Summary.Value
+        Value, now = self.Summary.Value, time.time()
         for step, tags in scalars.items():
             values = [Value(tag=tag, simple_value=value) for tag, value in tags.items()]
-            self.writer.add_summary(self.Summary(value=values), step)
-        self.writer.flush()  # a running run can be looked at
+            self._write(self.Event(step=step, wall_time=now, summary=self.Summary(value=values)))
+        self.file.flush()
 
     def close(self) -> None:
-        self.writer.close()
+        self.file.close()
 
 
 class _Wandb:

@@ -22,8 +22,8 @@ def build_summary(
     spec: EnvSpec = trainer.spec
     host = jax.tree.map(np.asarray, carries)
     per_seed = []
+    history.mark_solved(trainer.seeds, spec.solve_score)
     for s, seed in enumerate(trainer.seeds):
-        history.mark_solved(seed, spec.solve_score)
         if host.diverged[s]:
             status = "diverged"
         elif history.solved.get(seed) is not None:
