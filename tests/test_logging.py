@@ -23,7 +23,7 @@ from evoac.envs import EvoacError
 from evoac.registry import build_config
 from evoac.runner import History, RunConfig, curves_csv, resume, train
 from evoac.runner.history import CurvesFile
-from evoac.runner.loggers import LogSettings, iteration_scalars
+from evoac.runner.loggers import LogSettings, _row_quantiles, iteration_scalars
 from evoac.runner.rundir import PARTIAL_SUMMARY_FILE
 
 # 2 seeds, 6 evaluation blocks of 20 iterations, one block per chunk: 6 checkpoints.
@@ -178,6 +178,15 @@ def test_iteration_scalars_are_means_and_quartiles_over_the_seeds_that_ran():
     assert not any(tag.startswith("eval/confirm") for tag in first | second)  # none asked for
     assert second["seed_1/charts/return_mean"] == 60.0 and "seed_2/charts/return_mean" not in second
     assert "seed_0/eval/return_mean" not in first  # seed 0 was not evaluated at iteration 1
+
+
+def test_row_quantiles_equal_numpys_nanquantile():
+    values = np.random.default_rng(0).normal(size=(40, 9))
+    values[np.random.default_rng(1).random(values.shape) < 0.4] = np.nan
+    values[:, 0] = 1.0  # every row has a value, as where the logger asks
+    values[3, 1:] = np.nan
+    q25, q75 = _row_quantiles(values, (0.25, 0.75))
+    np.testing.assert_allclose([q25, q75], np.nanquantile(values, [0.25, 0.75], axis=1))
 
 
 def test_curves_file_written_chunk_by_chunk_equals_one_full_write():

@@ -12,7 +12,7 @@ seed's own values go under `seed_K/TAG` too. Tags, like CleanRL's:
     charts/train_episodes, charts/train_steps   cumulative per seed, mean over seeds
     charts/seeds_training                   seeds that ran the iteration
     eval/return_mean, eval/confirm_return_mean   where the iteration ended an evaluation block
-    losses/..., es/..., a2c/..., explore/...   what the algorithm reports (+ quartiles)
+    losses/..., es/..., a2c/..., ea2c/..., explore/...   the algorithm's own (+ quartiles)
     perf/steps_per_s                        all seeds' training steps per second of the chunk
                                             (compile excluded), at its last iteration
 """
