@@ -18,12 +18,12 @@ from typing import Annotated, Any
 
 import typer
 
-try:
-    from click import exceptions as click_errors
-    from click.exceptions import Abort, Exit
-except ImportError:  # recent typer vendors click instead of depending on it
+try:  # recent typer vendors click: its exceptions, not a click installed beside it (by wandb)
     from typer._click import exceptions as click_errors
     from typer.exceptions import Abort, Exit
+except ImportError:  # older typer depends on click
+    from click import exceptions as click_errors
+    from click.exceptions import Abort, Exit
 
 from evoac.jax_setup import configure_jax
 

@@ -45,8 +45,6 @@ def train(
     if algo_config is None:
         algo_config = build_config(run.algo, run.preset)
     validate(algo_config)
-    if log is not None:
-        log.check(out)
     trainer = Trainer(run, algo_config)
     return run_trainer(
         trainer, out, progress, overwrite=overwrite, resume=resume, start=start, log=log

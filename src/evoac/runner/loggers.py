@@ -122,8 +122,8 @@ def iteration_scalars(rows: dict[str, np.ndarray], per_seed: bool = False) -> di
             names = np.array([f"seed_{seed}/{tag}" for seed in seeds.tolist()], dtype=object)
             for i in np.flatnonzero(present).tolist():
                 has = ~np.isnan(values[i])
-                found = zip(names[has].tolist(), values[i, has].tolist(), strict=True)
-                scalars[steps[i]].update(found)
+                pairs = zip(names[has].tolist(), values[i, has].tolist(), strict=True)
+                scalars[steps[i]].update(pairs)
 
     reported = sorted(name for name in rows if "/" in name)
     for column, tag in (*_QUARTILE_TAGS.items(), *((name, name) for name in reported)):
@@ -177,10 +177,6 @@ class RunLogger:
         except BaseException:
             self.__exit__()
             raise
-
-    @property
-    def enabled(self) -> bool:
-        return bool(self.writers)
 
     def log_chunk(self, rows: dict[str, np.ndarray], seconds: float) -> None:
         """Write a chunk's rows; `seconds` is the chunk's wall time, for `perf/steps_per_s`."""
