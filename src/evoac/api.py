@@ -46,6 +46,7 @@ from evoac.runner import (
     train_in_memory,
 )
 from evoac.runner import train as train_into
+from evoac.runner.loggers import LogSettings
 
 RUN_SETTINGS = tuple(f.name for f in dataclasses.fields(RunConfig))
 """`RunConfig` fields; `train`'s other keyword settings are the algorithm's config fields."""
@@ -183,12 +184,16 @@ def train_configured(
     *,
     progress: Any = True,
     overwrite: bool = False,
+    log: LogSettings | None = None,
 ) -> Run:
-    """Train `run` with `algo_config` (from `configure`) into `out`, or in memory if None."""
+    """Train `run` with `algo_config` (from `configure`) into `out`, or in memory if None;
+    `log`: TensorBoard or W&B logging (`runner.loggers`), into `out` only."""
     if out is None:
+        if log is not None:
+            log.check(None)  # a one-line error where logging asks for a run directory
         files = train_in_memory(run, algo_config, progress)
         return Run({name: _as_bytes(data) for name, data in files.items()})
-    train_into(run, algo_config, out=Path(out), progress=progress, overwrite=overwrite)
+    train_into(run, algo_config, out=Path(out), progress=progress, overwrite=overwrite, log=log)
     return load_run(out)
 
 

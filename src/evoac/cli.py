@@ -19,12 +19,12 @@ from typing import Annotated, Any
 
 import typer
 
-try:
-    from click import exceptions as click_errors
-    from click.exceptions import Abort, Exit
-except ImportError:  # recent typer vendors click instead of depending on it
+try:  # recent typer vendors click: its exceptions, not a click installed beside it (by wandb)
     from typer._click import exceptions as click_errors
     from typer.exceptions import Abort, Exit
+except ImportError:  # older typer depends on click
+    from click import exceptions as click_errors
+    from click.exceptions import Abort, Exit
 
 from evoac.jax_setup import configure_jax
 
@@ -203,6 +203,17 @@ def train(
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="replace the run already in --out")] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
+    log: Annotated[
+        str | None,
+        typer.Option(
+            metavar="tensorboard|wandb",
+            help="also log per-iteration metrics to OUT/tensorboard or OUT/wandb (both: "
+            "comma-separated; extra log); --resume logs on as the run did",
+        ),
+    ] = None,
+    log_per_seed: Annotated[
+        bool, typer.Option(help="with --log: every seed's metrics too, not only over seeds")
+    ] = False,
     **run: Any,
 ) -> None:
     """Train SEEDS seeds of ALGO at once and write the results directory.
@@ -214,6 +225,7 @@ def train(
     from evoac.config import parse_set_args
     from evoac.envs import EvoacError
     from evoac.registry import get_entry
+    from evoac.runner.loggers import LogSettings
 
     if resume is not None:
         _resume(ctx, resume, quiet)
@@ -248,7 +260,14 @@ def train(
     if out is None:
         out = Path("runs") / f"{algo}-{_path_safe(run['env_id'])}-{datetime.now():%Y%m%d-%H%M%S}"
     with _resume_hint_on_ctrl_c(out):
-        result = train_configured(run_config, config, out, progress=not quiet, overwrite=overwrite)
+        result = train_configured(
+            run_config,
+            config,
+            out,
+            progress=not quiet,
+            overwrite=overwrite,
+            log=LogSettings.parse(log, log_per_seed),
+        )
     _print_summary(result.summary, out)
 
 
