@@ -62,6 +62,14 @@ BAD_INPUTS = {
     "devices-not-int": (["a2c", "--devices", "x"], ["--devices=x is not a valid integer"]),
     "too-many-devices": (["a2c", "--devices", "64"], ["--devices=64", "at most 2"]),
     "zero-eval-episodes": (["a2c", "--eval-episodes=0"], ["--eval-episodes=0", ">= 1"]),
+    "minibatches-not-dividing": (
+        ["ppo", "--set", "num_minibatches=5"],
+        ["--set num_minibatches=5", "--set num_envs x --set num_steps", "divisor of 512"],
+    ),
+    "steps-below-one-rollout": (
+        ["ppo", "--env", "Pendulum-v1", "--max-steps", "100"],
+        ["--max-steps=100", "below one iteration of ppo", "at least 2048"],
+    ),
 }
 NO_FIELD_NAMES = ("num_seeds", "seed_ids", "max_episodes", "seed_group", "eval_episodes", "(")
 """What no error line of `evoac train` shows: internal field names, Python tuples."""

@@ -251,12 +251,6 @@ def train(
             raise EvoacError(f"--num-envs={num_envs} is out of range; expected >= 1")
         overrides[NUM_ENVS_FIELDS[algo]] = num_envs
     run_config, config = configure(algo, run, overrides)
-    if run_config.preset != run["preset"]:
-        print(
-            f"{algo} has no {run['preset']} preset: training with preset {run_config.preset}, "
-            f"its preset for {run_config.env_id} (`evoac list`)",
-            file=sys.stderr,
-        )
     if out is None:
         out = Path("runs") / f"{algo}-{_path_safe(run['env_id'])}-{datetime.now():%Y%m%d-%H%M%S}"
     with _resume_hint_on_ctrl_c(out):
@@ -267,6 +261,11 @@ def train(
             progress=not quiet,
             overwrite=overwrite,
             log=LogSettings.parse(log, log_per_seed),
+        )
+    if run_config.preset != run["preset"]:  # said after the run: bad input stays one line
+        print(
+            f"{algo} has no {run['preset']} preset: trained with preset {run_config.preset}, "
+            f"its preset for {run_config.env_id} (`evoac list`)"
         )
     _print_summary(result.summary, out)
 

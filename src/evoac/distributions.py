@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evoac import networks
-from evoac.config import option
+from evoac.config import FieldError, option
 from evoac.envs import EvoacError, box_bounds, is_continuous
 
 Apply = Callable[[Any, Any, jax.Array], jax.Array]
@@ -386,10 +386,11 @@ def for_action_space(space: Any, settings: Any = None) -> Categorical | Diagonal
             default = ActionSettings.__dataclass_fields__[name].default
             value = getattr(settings, name, default)
             if value != default:
-                raise EvoacError(
-                    f"{name}={value} applies only to continuous action spaces; this env's "
-                    f"actions are discrete (leave {name} at its default {default})"
-                )
+                raise FieldError(
+                    type(settings), name, value,
+                    "applies only to continuous action spaces; this env's actions are "
+                    f"discrete (leave {{{name}}} at its default {default})",
+                )  # fmt: skip
         return Categorical(int(space.n))
     raise EvoacError(f"action space {space!r} is not supported: only discrete and box actions")
 

@@ -40,8 +40,8 @@ from evoac.algorithm import (
     Strategy,
     source_return_max,
 )
-from evoac.config import option
-from evoac.envs import EvoacError, episode_returns
+from evoac.config import FieldError, option
+from evoac.envs import episode_returns
 from evoac.es import ES, ESConfig, ESSettings, selection_option
 from evoac.exploration import EpisodeSummary, NoveltySearch, NoveltySettings
 from evoac.strategies import PopulationSettings, population_strategy
@@ -334,10 +334,10 @@ class EvolutionaryHybrid(Hybrid):
         self.name = f"e{learner.name}"  # the namespace of its metrics: ea2c/fitness_best
         per_update = learner.episodes_per_update
         if config.member_episodes % per_update:
-            raise EvoacError(
-                f"{config.member_episodes_field}={config.member_episodes} is not a multiple of "
-                f"episodes_per_update={per_update}"
-            )
+            raise FieldError(
+                type(config), config.member_episodes_field, config.member_episodes,
+                f"is not a multiple of the learner's {per_update} episodes per update",
+            )  # fmt: skip
         self.updates_per_member = config.member_episodes // per_update
         template = networks.param_template(self.actor, learner.obs_dim)
         flat, self.unravel = ravel_pytree(exploration.trainable(template))

@@ -46,9 +46,9 @@ from evoac.algorithm import (
     TRAIN_RETURN_MEAN,
     TRAIN_STEPS,
 )
-from evoac.config import option
+from evoac.config import FieldError, option
 from evoac.distributions import ActionSettings
-from evoac.envs import EvoacError, env_dims
+from evoac.envs import env_dims
 from evoac.exploration import ObsNormSettings
 
 NO_RETURN = float(jnp.finfo(jnp.float32).min)
@@ -161,10 +161,11 @@ class PPO:
     def __init__(self, config: PPOConfig, env: Any, env_params: Any, horizon: int):
         batch = config.num_envs * config.num_steps
         if batch % config.num_minibatches:
-            raise EvoacError(
-                f"num_envs * num_steps = {batch} is not divisible by "
-                f"num_minibatches = {config.num_minibatches}"
-            )
+            raise FieldError(
+                PPOConfig, "num_minibatches", config.num_minibatches,
+                f"does not divide the rollout's {batch} steps, {{num_envs}} x {{num_steps}}; "
+                f"use a divisor of {batch}",
+            )  # fmt: skip
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, _ = env_dims(env, env_params)
