@@ -305,7 +305,9 @@ def main() -> None:
     parser.add_argument("--steps-1000", type=int, default=20_000,
                         help="env steps per seed at 1000 seeds (throughput only)")  # fmt: skip
     parser.add_argument("--ref-steps", type=int, default=20_480, help="references' timed run")
-    parser.add_argument("--return-seeds", type=int, default=10, help="references' return runs")
+    parser.add_argument("--return-seeds", type=int, default=10, help="SB3's return runs")
+    parser.add_argument("--sbx-return-seeds", type=int, default=4,
+                        help="SBX's return runs (slow on CPU: about 1k steps/s)")  # fmt: skip
     parser.add_argument("--jobs", type=int, default=2, help="references' return runs at once")
     parser.add_argument("--sb3-python", default=sys.executable)
     parser.add_argument("--sbx-python", default=sys.executable)
@@ -318,7 +320,7 @@ def main() -> None:
         return
     if opts.quick:
         opts.seeds, opts.steps, opts.steps_1000 = "1,10", 8192, 4096
-        opts.ref_steps, opts.return_seeds = 4096, 2
+        opts.ref_steps, opts.return_seeds, opts.sbx_return_seeds = 4096, 2, 1
     started = time.strftime("%Y-%m-%d %H:%M:%S")
     load_start = " ".join(f"{x:.2f}" for x in os.getloadavg())
     cache = tempfile.TemporaryDirectory(prefix="evoac-bench-cache-")  # cold compiles
@@ -346,7 +348,7 @@ def main() -> None:
                 run_worker, python, "reference", system, opts.steps, seed, True
             )
             for system, python in pythons.items()
-            for seed in range(opts.return_seeds)
+            for seed in range(opts.sbx_return_seeds if system == "sbx-zoo" else opts.return_seeds)
         }
         for (system, seed), future in futures.items():
             result = future.result()

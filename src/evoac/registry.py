@@ -287,7 +287,7 @@ def resolve_preset(algo: str, preset: str, env_id: str | None = None) -> str:
     """The preset a run of `algo` on `env_id` asking for `preset` gets: `preset` itself, but
     `paper` for an algorithm the paper has no setting of (ppo) is its env's tuned preset."""
     entry = get_entry(algo)
-    if preset != "paper" or preset in entry.presets:
+    if preset != "paper" or preset in entry.presets or not entry.env_presets:
         return preset
     return entry.env_presets.get(env_id or "", entry.env_presets["*"])
 
