@@ -266,7 +266,7 @@ def test_tanh_squash_is_an_option_of_continuous_envs_only():
     state, _ = jax.jit(a2c.step)(a2c.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1))
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state))
     env, env_params, _ = make_env("CartPole-v0")
-    with pytest.raises(EvoacError, match="^action_squash=tanh applies only to continuous"):
+    with pytest.raises(EvoacError, match="^action_squash='tanh' applies only to continuous"):
         A2C(A2CConfig(action_squash="tanh"), env, env_params, 200)
     with pytest.raises(EvoacError, match="needs finite action bounds"):
         DiagonalGaussian((-np.inf,), (1.0,), squash="tanh")

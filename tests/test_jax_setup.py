@@ -67,9 +67,12 @@ def test_importing_evoac_sets_no_flag_and_patches_nothing():
 
 
 def test_dir_shows_only_the_public_api():
-    assert dir(evoac) == ["__version__", "configure_jax", "load_policy"]
-    assert evoac.__all__ == ["__version__", "configure_jax", "load_policy"]
-    assert callable(evoac.load_policy)
+    public = [
+        "EvoacError", "Run", "__version__", "configure_jax", "load_policy", "load_run",
+        "register_env", "train",
+    ]  # fmt: skip
+    assert dir(evoac) == public and sorted(evoac.__all__) == public
+    assert callable(evoac.load_policy) and callable(evoac.train)
 
 
 @pytest.mark.parametrize(

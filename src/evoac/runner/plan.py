@@ -260,7 +260,7 @@ class Plan:
                     RunConfig,
                     "max_episodes",
                     run.max_episodes,
-                    f"is below one iteration of {run.algo} ({per_iteration} episodes); use at "
+                    f"is below one iteration of {run.algo}, {per_iteration} episodes; use at "
                     f"least {per_iteration}",
                 )
             bounds.append(run.max_episodes // per_iteration)
@@ -270,7 +270,7 @@ class Plan:
                     RunConfig,
                     "max_steps",
                     run.max_steps,
-                    f"is below one iteration of {run.algo} (at least {fewest_steps} steps); "
+                    f"is below one iteration of {run.algo}, at least {fewest_steps} steps; "
                     f"use at least {fewest_steps}, or 0 for no step budget",
                 )
             bounds.append(math.ceil(run.max_steps / fewest_steps))
