@@ -47,17 +47,14 @@ from pathlib import Path
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from throughput import _rss_mb, cpu_name, fmt, load_average, ratio  # noqa: E402
+
 ENV_ID = "Pendulum-v1"
 EVAL_EPISODES = 100
 
 
 # ---- workers: each runs in its own process and prints one JSON line --------------------------
-
-
-def _rss_mb() -> float:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def worker_evoac(seeds: int, steps: int, repeats: int) -> dict:
@@ -263,22 +260,8 @@ def median_ci(values: list[float], rng_seed: int = 0) -> tuple[float, float, flo
     return float(np.median(x)), float(np.quantile(boots, 0.025)), float(np.quantile(boots, 0.975))
 
 
-def fmt(x: float | None, digits: int = 0) -> str:
-    if x is None:
-        return "–"
-    if abs(x) >= 1e6:
-        return f"{x / 1e6:.2f}M"
-    if abs(x) >= 1e4:
-        return f"{x / 1e3:.0f}k"
-    return f"{x:,.{digits}f}"
-
-
 def pct(x: float | None) -> str:
     return "–" if x is None else f"{100 * x:.0f}%"
-
-
-def ratio(a: float | None, b: float | None) -> float | None:
-    return None if a is None or b is None or b == 0 else a / b
 
 
 def reference_whole_s(ref: dict, steps: int) -> float | None:
@@ -322,7 +305,7 @@ def main() -> None:
         opts.seeds, opts.steps, opts.steps_1000 = "1,10", 8192, 4096
         opts.ref_steps, opts.return_seeds, opts.sbx_return_seeds = 4096, 2, 1
     started = time.strftime("%Y-%m-%d %H:%M:%S")
-    load_start = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    load_start = load_average()
     cache = tempfile.TemporaryDirectory(prefix="evoac-bench-cache-")  # cold compiles
     pythons = {"sb3-zoo": opts.sb3_python, "sb3-evoac": opts.sb3_python, "sbx-zoo": opts.sbx_python}
 
@@ -354,7 +337,7 @@ def main() -> None:
             result = future.result()
             finals.setdefault(system, []).append(result)
             log(f"{system} seed {seed}: {result.get('final_return', result.get('error'))}")
-    load_end = " ".join(f"{x:.2f}" for x in os.getloadavg())
+    load_end = load_average()
     report = render(opts, rows, timed, finals, started, load_start, load_end)
     opts.out.write_text(report)
     print(report)
@@ -363,9 +346,7 @@ def main() -> None:
 def render(opts, rows, timed, finals, started, load_start, load_end) -> str:
     import jax
 
-    cpu = next(
-        (line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-         if line.startswith("model name")), platform.processor())  # fmt: skip
+    cpu = cpu_name()
     base = {system: ref.get("steps_per_s") for system, ref in timed.items()}
     lines = [
         "# PPO on Pendulum-v1: evoac against Stable-Baselines3 and SBX",

@@ -107,16 +107,11 @@ class Run:
     def seeds(self) -> list[int]:
         return list(self.summary["seeds"])
 
-    def policy(
-        self,
-        seed: int | None = None,
-        *,
-        stochastic: bool = False,
-        rng: np.random.Generator | int | Sequence[int] | None = None,
-    ) -> Policy:
+    def policy(self, seed: int | None = None, **options: Any) -> Policy:
         """The final policy of `seed` (default: the first) as `evoac.load_policy` gives it: a
-        numpy observation in, a greedy action out (`stochastic=True`: sampled with `rng`)."""
-        return self.trained.policy(seed, stochastic=stochastic, rng=rng)
+        numpy observation in, a greedy action out (`stochastic=True`: sampled with `rng`;
+        `TrainedRun.policy`)."""
+        return self.trained.policy(seed, **options)
 
     def save(self, out: str | Path, *, overwrite: bool = False) -> Path:
         """Write the run directory `out` (the files `evoac train --out OUT` writes), so that

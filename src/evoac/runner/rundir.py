@@ -289,22 +289,9 @@ def to_host(x: Any) -> np.ndarray:
     return np.asarray(x)
 
 
-def save_checkpoint(
-    out: Path,
-    trainer: Trainer,
-    carries: SeedCarry,
-    history: History,
-    next_block: int,
-    digest: str,
-    elapsed_s: float,
-    compile_s: float,
-    resumes: int,
-) -> None:
-    """Atomically write everything needed to continue the run from `next_block`."""
-    payload = checkpoint_bytes(
-        trainer, carries, history, next_block, digest, elapsed_s, compile_s, resumes
-    )
-    atomic_write(out / CHECKPOINT_FILE, payload)
+def save_checkpoint(out: Path, *state: Any) -> None:
+    """Atomically write everything needed to continue the run: `checkpoint_bytes(*state)`."""
+    atomic_write(out / CHECKPOINT_FILE, checkpoint_bytes(*state))
 
 
 def checkpoint_bytes(
