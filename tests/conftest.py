@@ -18,6 +18,13 @@ import pytest  # noqa: E402
 
 from evoac.analysis import RunResults  # noqa: E402
 from evoac.envs import make_env  # noqa: E402
+from evoac.runner import enable_compilation_cache  # noqa: E402
+
+# The on-disk cache of compiled programs that every `Trainer` turns on (`~/.cache/evoac/jax`,
+# or `$EVOAC_COMPILATION_CACHE`), on from the start: the tests that jit an algorithm's step
+# themselves compile as a run does, once, instead of only once the first run in this process
+# turned it on. The cache keys a program by its HLO, compile options and JAX version.
+enable_compilation_cache()
 
 
 @pytest.fixture(scope="session")

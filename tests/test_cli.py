@@ -3,14 +3,17 @@
 Each subprocess pays seconds for importing JAX and gymnax, so the commands run concurrently in
 one module fixture, and the bad inputs run twice over: a few as their own `evoac` process (exit
 status of a real process), and all of them through `evoac.cli.main`, the console script's entry
-point, in one driver process.
+point, in this process while those run.
 """
 
+import contextlib
 import csv
 import dataclasses
+import io
 import json
 import subprocess
 import sys
+import traceback
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -31,7 +34,7 @@ from evoac.runner import RunConfig
 
 EVOAC = [sys.executable, "-m", "evoac.cli"]
 SCRIPT = str(Path(sys.executable).parent / "evoac")
-MAX_PARALLEL = 3  # each process spends seconds importing JAX; more only thrashes 2 cores
+MAX_PARALLEL = 2  # each process spends seconds importing JAX; more only thrashes 2 cores
 
 # name -> (arguments after `train`, substrings the error line must contain)
 BAD_INPUTS = {
@@ -77,23 +80,20 @@ NO_FIELD_NAMES = ("num_seeds", "seed_ids", "max_episodes", "seed_group", "eval_e
 # bad inputs that also run as a process of their own (argument parser, EvoacError, file system)
 OWN_PROCESS = ("unknown-algorithm", "seeds-not-int", "unwritable-out")
 
-DRIVER = """
-import contextlib, io, json, sys, traceback
-from evoac.cli import main
-results = {}
-for name, argv in json.loads(sys.argv[1]).items():
+
+def run_main(argv: list[str]) -> tuple[int, str, str]:
+    """`evoac.cli.main(argv)` in this process: (exit status, stdout, stderr)."""
     out, err, code = io.StringIO(), io.StringIO(), 0
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
-            main(argv)
+            evoac.cli.main(argv)
         except SystemExit as exit:
             code = exit.code if isinstance(exit.code, int) else int(exit.code is not None)
         except BaseException:
             traceback.print_exc()
             code = 1
-    results[name] = [code, out.getvalue(), err.getvalue()]
-print(json.dumps(results))
-"""
+    return code, out.getvalue(), err.getvalue()
+
 
 # the columns issue 2 lists for curves.csv
 CURVE_COLUMNS = (
@@ -122,7 +122,6 @@ def cli(tmp_path_factory):
         "train": EVOAC + TRAIN_ARGS + ["--out", str(tmp / "run")],
         "list": [SCRIPT, "list"],
         "help": EVOAC + ["train", "--help"],
-        "driver": [sys.executable, "-c", DRIVER, json.dumps(bad)],
         "own-unknown-algorithm": [SCRIPT, *bad["unknown-algorithm"]],
         "own-seeds-not-int": EVOAC + bad["seeds-not-int"],
         "own-unwritable-out": EVOAC + bad["unwritable-out"],
@@ -133,10 +132,12 @@ def cli(tmp_path_factory):
         return proc.returncode, proc.stdout, proc.stderr
 
     with ThreadPoolExecutor(MAX_PARALLEL) as pool:  # `train` first: it is the longest
-        results = dict(zip(commands, pool.map(execute, commands.values()), strict=True))
-    code, stdout, stderr = results.pop("driver")
-    assert code == 0, stderr
-    results |= {name: tuple(result) for name, result in json.loads(stdout).items()}
+        running = pool.map(execute, commands.values())
+        with pytest.MonkeyPatch.context() as patch:  # meanwhile every bad input through main
+            patch.chdir(tmp)
+            in_process = {name: run_main(argv) for name, argv in bad.items()}
+        results = dict(zip(commands, running, strict=True))
+    results |= in_process
     results["tmp"] = tmp
     return results
 

@@ -172,9 +172,11 @@ def test_num_envs_sets_the_envs_side_by_side(capsys):
 @pytest.mark.slow
 def test_a2c_learns_cartpole_v1_on_the_host(tmp_path):
     run = RunConfig(
-        algo="a2c", env_id="gymnasium/CartPole-v1", num_seeds=2, max_episodes=300,
-        eval_every=100, eval_episodes=10,
+        algo="a2c", env_id="gymnasium/CartPole-v1", num_seeds=2, max_episodes=150,
+        eval_every=150, eval_episodes=5,
     )  # fmt: skip
+    # 150 episodes: the last 50 returns are 3 to 8 times the first 50's (seeds 0 to 5 checked);
+    # later episodes run long, so 300 cost four times the host steps.
     train(run, out=tmp_path, progress=False)
     curves = np.genfromtxt(tmp_path / "curves.csv", delimiter=",", names=True)
     for seed in np.unique(curves["seed"]):
