@@ -301,7 +301,8 @@ def test_reproduce_falls_back_to_paper_for_algorithms_without_the_preset(tmp_pat
         out=tmp_path / "r",
         preset="mountaincar",
         algorithms=("a2c", "es"),
-        max_episodes=40,
+        max_episodes=50,  # the settings of the next test: the two runs they share compile once
+        variants=("sampled",),  # the presets are the point here, not both candidate actions
         progress=False,
     )
     assert _runs_in_table(tmp_path / "r") == [("a2c", "paper"), ("es", "mountaincar")]
@@ -319,6 +320,7 @@ def test_reproduce_on_mountaincar_runs_the_paper_presets_beside_the_exploration_
         out=tmp_path / "r",
         algorithms=("a2c", "es"),
         max_episodes=50,
+        variants=("sampled",),
         progress=False,
     )
     assert _runs_in_table(tmp_path / "r") == [
