@@ -159,25 +159,13 @@ def test_report_rejects_a_directory_that_is_not_a_run(tmp_path):
         report([tmp_path], tmp_path / "out")
 
 
-def test_reproduce_rejects_an_unknown_preset_before_training(tmp_path):
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "evoac.cli",
-            "reproduce",
-            "--preset",
-            "nope",
-            "--out",
-            str(tmp_path / "r"),
-        ],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert result.returncode == 2
-    assert len(result.stderr.strip().splitlines()) == 1
-    assert "nope" in result.stderr
+def test_reproduce_rejects_an_unknown_preset_before_training(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["reproduce", "--preset", "nope", "--out", str(tmp_path / "r")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1
+    assert "nope" in err
     assert not (tmp_path / "r").exists()
 
 
