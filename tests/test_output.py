@@ -99,18 +99,18 @@ def test_progress_without_a_terminal_is_plain_lines_on_stderr_compiling_first(re
     assert "\r" not in stderr and "compiling (" not in stdout and "ETA" not in stdout
 
 
-def test_progress_on_a_terminal_is_a_bar_on_stderr_with_a_compiling_phase_and_an_eta(tmp_path):
-    env = {**os.environ, "TTY_COMPATIBLE": "1", "COLUMNS": "200"}
-    proc = subprocess.run(
-        [sys.executable, "-m", "evoac.cli", "train", "a2c", "--seeds", "2", "--max-episodes",
-         "40", "--eval-every", "20", "--out", str(tmp_path / "run")],
-        capture_output=True, text=True, env=env, timeout=300,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    frames = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", proc.stderr).replace("\r", "\n")
+def test_progress_on_a_terminal_is_a_bar_on_stderr_with_a_compiling_phase_and_an_eta(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # rich: stderr is a terminal, 200 columns wide
+    monkeypatch.setenv("COLUMNS", "200")
+    argv = ["train", "a2c", "--seeds", "2", "--max-episodes", "40", "--eval-every", "20"]
+    code, stdout, stderr = run_cli([*argv, "--out", str(tmp_path / "run")])
+    assert code == 0, stderr
+    frames = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", stderr).replace("\r", "\n")
     assert re.search(r"a2c CartPole-v0 .*\d:\d\d:\d\d ETA - compiling \.\.\.", frames)
     assert re.search(r"ETA \d:\d\d:\d\d it \d+ · eps", frames)
-    assert "━" not in proc.stdout and "compiling ..." not in proc.stdout
+    assert "━" not in stdout and "compiling ..." not in stdout
 
 
 def test_summary_says_how_many_seeds_got_there_and_gives_both_rates(readme_run):
