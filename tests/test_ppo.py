@@ -229,17 +229,16 @@ def test_presets_are_cleanrls_classic_control_defaults():
 
 
 @pytest.mark.slow
-def test_ppo_learns_cartpole_v1_over_8_seeds():
+def test_ppo_learns_cartpole_v1_over_16_seeds():
     algo = make_ppo(anneal_iterations=120)
 
     def train(key):
         init_key, key = jax.random.split(key)
         return jax.lax.scan(algo.step, algo.init(init_key), jax.random.split(key, 120))[1]
 
-    metrics = jax.jit(jax.vmap(train))(jax.random.split(jax.random.PRNGKey(0), 8))
+    metrics = jax.jit(jax.vmap(train))(jax.random.split(jax.random.PRNGKey(0), 16))
     late = np.asarray(metrics[algorithm.TRAIN_RETURN_MEAN])[:, -10:].mean(1)
-    # A random policy's episodes last about 22 steps. Over 8 seeds of PRNGKey(0) to (4): medians
-    # 241 to 276, the worst seed 180.
+    # A random policy's episodes last about 22 steps.
     assert np.median(late) > 150 and (late > 60).all(), late
     np.testing.assert_array_equal(np.asarray(metrics[algorithm.TRAIN_STEPS]), 512)
 
@@ -333,16 +332,15 @@ def test_ppo_without_a_preset_takes_its_envs_tuned_one(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_ppo_learns_pendulum_v1_over_8_seeds():
+def test_ppo_learns_pendulum_v1_over_16_seeds():
     from evoac.runner import RunConfig, train
 
     run = RunConfig(
-        algo="ppo", env_id="Pendulum-v1", num_seeds=8, max_episodes=0, max_steps=60_000,
+        algo="ppo", env_id="Pendulum-v1", num_seeds=16, max_episodes=0, max_steps=60_000,
         eval_every=300, early_stop=False,
     )  # fmt: skip
     summary = train(run, progress=False)
     assert summary["preset"] == "pendulum"
     final = np.array([seed["final_eval_return"] for seed in summary["per_seed"]])
-    # A random policy scores about -1200; the preset reaches about -180 by 100k steps. Seeds
-    # 0-7, 8-15, 16-23 and 24-31 at 60k: medians -229 to -260, the worst seed -335.
+    # A random policy scores about -1200; the preset reaches about -180 by 100k steps.
     assert np.median(final) > -400 and final.min() > -900, final
