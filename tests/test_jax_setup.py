@@ -9,7 +9,6 @@ import os
 import subprocess
 import sys
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -244,9 +243,8 @@ TRAIN = (
 
 @pytest.mark.skipif(cpu_device_count() < 2, reason="needs a process that may use 2 cores")
 def test_training_on_one_cpu_device_of_several_cores_says_how_to_use_them():
-    setups = ("import evoac\n" + TRAIN, "import evoac\nevoac.configure_jax()\n" + TRAIN)
-    with ThreadPoolExecutor(2) as pool:  # two processes side by side: each imports for seconds
-        unset, configured = pool.map(report, setups)
+    unset = report("import evoac\n" + TRAIN)
     assert unset["devices"] == 1
     assert len(unset["warnings"]) == 1 and "call evoac.configure_jax()" in unset["warnings"][0]
+    configured = report("import evoac\nevoac.configure_jax()\n" + TRAIN)
     assert configured["devices"] > 1 and configured["warnings"] == []
