@@ -336,61 +336,11 @@ def _resume(ctx: typer.Context, run_dir: Path, quiet: bool) -> None:
 
 
 def _print_summary(summary: dict, out: Path) -> None:
-    agg = summary["aggregate"]
-    n = len(summary["seeds"])
-    print(
-        f"{summary['algo']} on {summary['env']}, {n} seeds: "
-        f"{_reached('first hit', agg['first_hit_episodes'], n)}; "
-        f"{_reached('solved', agg['solved_episodes'], n)}"
-    )
-    print(_time_and_rates(summary))
-    diverged = [p for p in summary["per_seed"] if p["status"] == "diverged"]
-    if diverged:
-        shown = ", ".join(
-            f"{p['seed']} at iteration {p['diverged_iteration']}" for p in diverged[:5]
-        )
-        more = f" and {len(diverged) - 5} more" if len(diverged) > 5 else ""
-        others = "; the others trained on" if len(diverged) < n else ""
-        print(
-            f"diverged: {len(diverged)} of {n} seeds (seed {shown}{more}), each frozen at its "
-            f"last finite parameters{others}"
-        )
+    from evoac.runner.summary import summary_lines
+
+    for line in summary_lines(summary):
+        print(line)
     print(f"results: {out}")
-
-
-def _reached(what: str, episodes: dict, num_seeds: int) -> str:
-    """`what: K of N seeds, mean E episodes [95% CI lo, hi]` over the seeds that got there."""
-    if not episodes["n"]:
-        return f"{what}: none of {num_seeds} seeds within the budget"
-    lo, hi = episodes["ci95"]
-    ci = f" [95% CI {lo:.0f}, {hi:.0f}]" if lo is not None else ""
-    return (
-        f"{what}: {episodes['n']} of {num_seeds} seeds, "
-        f"mean {episodes['mean']:.1f} training episodes{ci}"
-    )
-
-
-def _time_and_rates(summary: dict) -> str:
-    """Wall and compile time, and the rate of training steps with and without compiling, as
-    benchmarks/README.md defines steady steps/s (wall time minus compile time)."""
-    wall, compile_s = summary["wall_time_s"], summary["compile_time_s"]
-    line = f"{wall:.1f} s wall, {compile_s:.1f} s of it compiling"
-    steps = summary.get("train_steps_total")
-    if steps is None:  # a summary.json from before it was recorded
-        return f"{line}; {_rate(summary['steps_per_s'])} env steps/s steady (compile excluded)"
-    return (
-        f"{line}; {steps:,} training env steps over all {len(summary['seeds'])} seeds: "
-        f"{_rate(summary['steps_per_s'])} steps/s steady (compile excluded), "
-        f"{_rate(steps / max(wall, 1e-9))} steps/s over the whole wall time"
-    )
-
-
-def _rate(per_s: float) -> str:
-    if per_s >= 1e6:
-        return f"{per_s / 1e6:.2f}M"
-    if per_s >= 1e4:
-        return f"{per_s / 1e3:.1f}k"
-    return f"{per_s:,.0f}"
 
 
 def reproduce(
