@@ -67,6 +67,14 @@ def rate(values: Sequence[float | None]) -> float:
     return float(np.mean([v is not None for v in values])) if len(values) else 0.0
 
 
+def rate_ci(events: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of the rate `events / n` (scipy's `binomtest`); NaN for n = 0."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    ci = stats.binomtest(events, n).proportion_ci(confidence, method="wilson")
+    return (float(ci.low), float(ci.high))
+
+
 def episodes_or_inf(values: Sequence[float | None]) -> np.ndarray:
     """Episode counts with 'never' as +inf, so rank statistics treat it as the worst."""
     return np.array([np.inf if v is None else float(v) for v in values])

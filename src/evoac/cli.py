@@ -59,6 +59,8 @@ def _shown(value: Any) -> str:
 @functools.cache
 def build_app() -> typer.Typer:
     """The `evoac` commands. Imports the registry, so JAX starts: `configure_jax` comes first."""
+    from evoac.sweep.command import sweep as sweep_command
+
     app = typer.Typer(
         add_completion=False,
         no_args_is_help=True,
@@ -70,6 +72,7 @@ def build_app() -> typer.Typer:
         _with_run_options(train)
     )
     app.command()(reproduce)
+    app.command(context_settings={"max_content_width": 110})(_with_run_options(sweep_command))
     app.command()(plot)
     app.command("list")(list_all)
     app.command("eval")(eval_run)
@@ -411,15 +414,26 @@ def plot(
     ],
     out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/plots"),
 ) -> None:
-    """Redraw tables and figures from results files, without training."""
+    """Redraw tables and figures from results files, without training; a sweep directory
+    alone: its sweep.csv, best.md and figures."""
     import json
 
+    from evoac import sweep
     from evoac.reproduce import report
 
+    if len(run_dirs) == 1 and sweep.is_sweep_dir(run_dirs[0]):
+        trials, rank_by = sweep.load_sweep(run_dirs[0])
+        paths = sweep.report(trials, run_dirs[0], out, rank_by)
+        print(f"wrote {len(paths)} files to {out}")
+        return
     expanded: list[Path] = []
     for run_dir in run_dirs:
         manifest = run_dir / "reproduce.json"
-        if manifest.is_file():
+        if sweep.is_sweep_dir(run_dir):  # beside other runs: its finished trials' runs
+            trials, _ = sweep.load_sweep(run_dir)
+            done = [sweep.trial_dir(run_dir, t) for t in trials]
+            expanded += [p for p in done if (p / "summary.json").is_file()]
+        elif manifest.is_file():
             expanded += [run_dir / p for p in json.loads(manifest.read_text())["runs"]]
         else:
             expanded.append(run_dir)

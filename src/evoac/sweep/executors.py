@@ -1,0 +1,187 @@
+"""Running a sweep's trials: `run_group` runs trials one after the other in this process; the
+executors hand groups of trials to it in worker processes.
+
+- local: `workers` 1 runs the groups here; more spawn that many processes (concurrent.futures),
+  each pinned to its own share of this process's cores, with as many CPU devices and OpenMP
+  threads, set before its JAX starts, so that the processes do not fight over cores.
+- ray: one Ray task per group, `max_retries` times retried when its worker dies; the retry
+  resumes each trial from its run directory's checkpoint (`evoac.runner.train(resume=True)`).
+
+This module imports no JAX: a spawned worker sets its devices up before JAX starts.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from evoac.jax_setup import configure_jax
+from evoac.sweep.spec import Trial
+
+TRIALS_DIR = "trials"
+MAX_RETRIES = 3
+"""How often Ray runs a group again after its worker died."""
+
+
+def trial_dir(sweep_dir: Path, trial: Trial) -> Path:
+    return Path(sweep_dir) / TRIALS_DIR / trial.name
+
+
+def run_group(trials: Sequence[Trial], sweep_dir: Path) -> list[str]:
+    """Train `trials` one after the other, each into its run directory under `sweep_dir`
+    (continued from its checkpoint, or left as it is if finished); return their names.
+
+    The unit of work an executor hands a worker. Trials of one `Trial.batch_key` differ only
+    in their algorithm's fields: a batched program could train such a group at once."""
+    from evoac.runner import train
+
+    for trial in trials:
+        run, config = trial.configure()
+        train(run, config, trial_dir(sweep_dir, trial), progress=False, resume=True)
+    return [trial.name for trial in trials]
+
+
+def plan_groups(trials: Sequence[Trial]) -> list[list[Trial]]:
+    """The groups the executors hand out: one trial each, so that every worker has work."""
+    return [[trial] for trial in trials]
+
+
+def worker_cores(workers: int) -> list[list[int]]:
+    """Each local worker's cores: this process's cores split evenly (at least one each)."""
+    cores = sorted(os.sched_getaffinity(0))
+    share = max(1, len(cores) // workers)
+    return [[cores[(i * share + j) % len(cores)] for j in range(share)] for i in range(workers)]
+
+
+def _pin_worker(core_sets) -> None:  # noqa: ANN001 - a multiprocessing queue
+    """A local worker's start, before JAX: its cores, its CPU devices and threads."""
+    cores = core_sets.get()
+    os.sched_setaffinity(0, cores)
+    os.environ["OMP_NUM_THREADS"] = str(len(cores))
+    configure_jax(cpu_devices=len(cores))
+
+
+def run_local(
+    groups: Sequence[list[Trial]],
+    sweep_dir: Path,
+    workers: int,
+    on_done: Callable[[list[Trial]], None],
+) -> None:
+    """Run `groups` here (`workers` 1) or in `workers` spawned processes; `on_done(group)`
+    after each, in the order they end."""
+    if workers <= 1:
+        for group in groups:
+            run_group(group, sweep_dir)
+            on_done(group)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    from evoac.envs import EvoacError
+
+    context = multiprocessing.get_context("spawn")  # JAX's threads do not survive a fork
+    core_sets = context.Queue()
+    for cores in worker_cores(workers):
+        core_sets.put(cores)
+    with ProcessPoolExecutor(
+        workers, mp_context=context, initializer=_pin_worker, initargs=(core_sets,)
+    ) as pool:
+        futures = {pool.submit(run_group, group, sweep_dir): group for group in groups}
+        try:
+            for future in as_completed(futures):
+                future.result()
+                on_done(futures[future])
+        except BrokenProcessPool:
+            raise EvoacError(
+                f"a worker process died; continue the sweep with evoac sweep --resume {sweep_dir}"
+            ) from None
+        finally:
+            for future in futures:
+                future.cancel()
+
+
+def connect_ray(address: str | None):  # noqa: ANN201 - the ray module
+    """Ray, connected to the cluster at `address` ("auto": the running one; None: the
+    running one, else a new local one); one-line `EvoacError`s where there is none."""
+    from evoac.envs import EvoacError
+
+    try:
+        import ray
+    except ImportError:
+        raise EvoacError(
+            "--executor ray needs Ray: pip install 'evoac[cluster]' (in a clone: "
+            "pip install -e '.[cluster]')"
+        ) from None
+    if ray.is_initialized():
+        return ray
+    if address not in (None, "auto"):
+        _check_reachable(address)
+    try:
+        ray.init(address=address, logging_level="warning")
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        detail = " ".join(str(err).split())[:160]
+        raise EvoacError(f"--ray-address {address}: no Ray cluster there ({detail})") from None
+    return ray
+
+
+def _check_reachable(address: str) -> None:
+    """A HOST:PORT that takes no TCP connection within seconds: one line, before Ray's own
+    attempts (which retry for a minute)."""
+    from evoac.envs import EvoacError
+
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise EvoacError(f"--ray-address {address!r} is not allowed; expected auto or HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as err:
+        raise EvoacError(
+            f"--ray-address {address} is unreachable ({err.strerror or err}); start the "
+            "cluster (ray start --head) or leave --ray-address out for a local one"
+        ) from None
+
+
+def _ray_group(trials: list[Trial], sweep_dir: str, cpus: int) -> list[str]:
+    """A Ray task: its CPU devices set (before JAX starts in a fresh worker), then the group."""
+    configure_jax(cpu_devices=cpus)
+    return run_group(trials, Path(sweep_dir))
+
+
+def run_ray(
+    groups: Sequence[list[Trial]],
+    sweep_dir: Path,
+    ray,  # noqa: ANN001 - the module `connect_ray` returned
+    cpus_per_group: int,
+    on_done: Callable[[list[Trial]], None],
+) -> None:
+    """One Ray task per group (`cpus_per_group` CPUs and as many JAX devices each),
+    retried `MAX_RETRIES` times if its worker dies; `on_done(group)` after each."""
+    from evoac.envs import EvoacError
+
+    task = ray.remote(num_cpus=cpus_per_group, max_retries=MAX_RETRIES)(_ray_group)
+    pending = {
+        task.remote(group, str(Path(sweep_dir).resolve()), cpus_per_group): group
+        for group in groups
+    }
+    try:
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            try:
+                ray.get(ref)
+            except ray.exceptions.RayTaskError as err:
+                cause = err.cause if isinstance(err.cause, Exception) else None
+                if isinstance(cause, EvoacError):
+                    raise EvoacError(str(cause)) from None
+                raise
+            except ray.exceptions.RayError as err:
+                raise EvoacError(
+                    f"a Ray task failed {MAX_RETRIES + 1} times ({type(err).__name__}); "
+                    f"continue the sweep with evoac sweep --resume {sweep_dir}"
+                ) from None
+            on_done(pending.pop(ref))
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
