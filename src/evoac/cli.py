@@ -423,7 +423,7 @@ def plot(
 
     if len(run_dirs) == 1 and sweep.is_sweep_dir(run_dirs[0]):
         trials, rank_by = sweep.load_sweep(run_dirs[0])
-        paths = sweep.report(trials, run_dirs[0], out, rank_by)
+        paths = sweep.write_report(trials, run_dirs[0], out, rank_by)
         print(f"wrote {len(paths)} files to {out}")
         return
     expanded: list[Path] = []

@@ -14,11 +14,15 @@ from __future__ import annotations
 
 import os
 import socket
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from evoac.jax_setup import configure_jax
-from evoac.sweep.spec import Trial
+
+if TYPE_CHECKING:
+    from evoac.sweep.spec import Trial
 
 TRIALS_DIR = "trials"
 MAX_RETRIES = 3
@@ -108,6 +112,8 @@ def connect_ray(address: str | None):  # noqa: ANN201 - the ray module
     running one, else a new local one); one-line `EvoacError`s where there is none."""
     from evoac.envs import EvoacError
 
+    if address not in (None, "auto"):
+        _check_reachable(address)
     try:
         import ray
     except ImportError:
@@ -117,13 +123,13 @@ def connect_ray(address: str | None):  # noqa: ANN201 - the ray module
         ) from None
     if ray.is_initialized():
         return ray
-    if address not in (None, "auto"):
-        _check_reachable(address)
     try:
-        ray.init(address=address, logging_level="warning")
+        with warnings.catch_warnings():  # JAX's warning on fork: Ray's subprocesses exec at once
+            warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+            ray.init(address=address, logging_level="warning")
     except (ConnectionError, RuntimeError, ValueError) as err:
-        detail = " ".join(str(err).split())[:160]
-        raise EvoacError(f"--ray-address {address}: no Ray cluster there ({detail})") from None
+        detail = " ".join(str(err).split()).split(". ")[0]
+        raise EvoacError(f"--ray-address {address}: no Ray cluster found ({detail})") from None
     return ray
 
 
@@ -144,10 +150,13 @@ def _check_reachable(address: str) -> None:
         ) from None
 
 
-def _ray_group(trials: list[Trial], sweep_dir: str, cpus: int) -> list[str]:
-    """A Ray task: its CPU devices set (before JAX starts in a fresh worker), then the group."""
+def _ray_group(records: list[dict], sweep_dir: str, cpus: int) -> list[str]:
+    """A Ray task: its CPU devices set, then the group. The trials come as records, whose
+    unpickling imports nothing: JAX starts only after `configure_jax`, in a fresh worker."""
     configure_jax(cpu_devices=cpus)
-    return run_group(trials, Path(sweep_dir))
+    from evoac.sweep.spec import Trial
+
+    return run_group([Trial.from_record(r) for r in records], Path(sweep_dir))
 
 
 def run_ray(
@@ -162,8 +171,9 @@ def run_ray(
     from evoac.envs import EvoacError
 
     task = ray.remote(num_cpus=cpus_per_group, max_retries=MAX_RETRIES)(_ray_group)
+    where = str(Path(sweep_dir).resolve())  # the workers' own directory may be another
     pending = {
-        task.remote(group, str(Path(sweep_dir).resolve()), cpus_per_group): group
+        task.remote([t.to_record() for t in group], where, cpus_per_group): group
         for group in groups
     }
     try:

@@ -241,7 +241,7 @@ def best_markdown(
     return "\n".join(lines)
 
 
-def report(
+def write_report(
     trials: Sequence[Trial], sweep_dir: Path, out: Path, rank_by: str = DEFAULT_RANK_BY
 ) -> dict[str, Path]:
     """Write sweep.csv, best.md and figures/ for the finished trials of a sweep into `out`
