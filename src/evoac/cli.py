@@ -430,9 +430,7 @@ def plot(
     for run_dir in run_dirs:
         manifest = run_dir / "reproduce.json"
         if sweep.is_sweep_dir(run_dir):  # beside other runs: its finished trials' runs
-            trials, _ = sweep.load_sweep(run_dir)
-            done = [sweep.trial_dir(run_dir, t) for t in trials]
-            expanded += [p for p in done if (p / "summary.json").is_file()]
+            expanded += sweep.finished_trial_dirs(run_dir)
         elif manifest.is_file():
             expanded += [run_dir / p for p in json.loads(manifest.read_text())["runs"]]
         else:

@@ -24,6 +24,7 @@ _LAZY = {
     "SWEEP_FILE": "evoac.sweep.driver",
     "Trial": "evoac.sweep.spec",
     "expand": "evoac.sweep.spec",
+    "finished_trial_dirs": "evoac.sweep.driver",
     "is_sweep_dir": "evoac.sweep.driver",
     "load_sweep": "evoac.sweep.driver",
     "read_spec": "evoac.sweep.spec",

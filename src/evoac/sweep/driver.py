@@ -110,6 +110,13 @@ def load_sweep(sweep_dir: str | Path) -> tuple[list[Trial], str]:
     )
 
 
+def finished_trial_dirs(sweep_dir: str | Path) -> list[Path]:
+    """The run directories of the sweep's finished trials, in the sweep's order."""
+    trials, _ = load_sweep(sweep_dir)
+    done = [trial_dir(Path(sweep_dir), t) for t in trials]
+    return [path for path in done if (path / "summary.json").is_file()]
+
+
 def is_sweep_dir(path: str | Path) -> bool:
     return (Path(path) / SWEEP_FILE).is_file()
 

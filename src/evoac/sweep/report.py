@@ -132,13 +132,9 @@ def configuration_label(trial: Trial) -> str:
 
 
 def _shown(value: Any) -> str:
-    return (
-        ",".join(map(str, value))
-        if isinstance(value, list | tuple)
-        else f"{value:g}"
-        if isinstance(value, float)
-        else str(value)
-    )
+    if isinstance(value, list | tuple):
+        return ",".join(map(str, value))
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def configurations(trials: Sequence[Trial]) -> dict[tuple, list[Trial]]:
