@@ -6,7 +6,7 @@
 The same sweep (`--configs` values of actor_lr, `--seeds` seeds each, no early stop, so every
 configuration does the same work) runs as `evoac sweep` in a fresh process, once serially
 (`--workers 1`: one trial after the other, each trial's seeds split over one CPU device per
-core) and once with `--workers 2` (each worker process pinned to one core, one CPU device),
+core) and once with `--workers 2` (each worker process with one CPU device, one thread),
 taking turns `--rounds` times. The compilation cache is off, so that each run compiles as a
 first run does. Throughput is training env steps (summed over trials and seeds) per second
 of the whole command's wall time, JAX's start and compiling included. Prints each run's

@@ -72,7 +72,7 @@ def test_two_local_workers_give_the_serial_per_seed_results(serial, tmp_path):
     devices = {
         json.loads((p / "summary.json").read_text())["devices"] for p in (out / "trials").iterdir()
     }
-    assert devices == {1}  # one core each
+    assert devices == {1}  # a core, so a device, each
 
 
 def lock_holder(run_dir: Path) -> int | None:

@@ -2,8 +2,9 @@
 executors hand groups of trials to it in worker processes.
 
 - local: `workers` 1 runs the groups here; more spawn that many processes (concurrent.futures),
-  each pinned to its own share of this process's cores, with as many CPU devices and OpenMP
-  threads, set before its JAX starts, so that the processes do not fight over cores.
+  each with as many CPU devices and OpenMP threads as its share of this process's cores, set
+  before its JAX starts, so that the processes do not fight over cores (XLA runs a device's
+  program on about one core).
 - ray: one Ray task per group, `max_retries` times retried when its worker dies; the retry
   resumes each trial from its run directory's checkpoint (`evoac.runner.train(resume=True)`).
 
@@ -52,19 +53,17 @@ def plan_groups(trials: Sequence[Trial]) -> list[list[Trial]]:
     return [[trial] for trial in trials]
 
 
-def worker_cores(workers: int) -> list[list[int]]:
-    """Each local worker's cores: this process's cores split evenly (at least one each)."""
-    cores = sorted(os.sched_getaffinity(0))
-    share = max(1, len(cores) // workers)
-    return [[cores[(i * share + j) % len(cores)] for j in range(share)] for i in range(workers)]
+def worker_devices(workers: int) -> int:
+    """Each local worker's CPU devices: its share of this process's cores (at least one)."""
+    return max(1, len(os.sched_getaffinity(0)) // workers)
 
 
-def _pin_worker(core_sets) -> None:  # noqa: ANN001 - a multiprocessing queue
-    """A local worker's start, before JAX: its cores, its CPU devices and threads."""
-    cores = core_sets.get()
-    os.sched_setaffinity(0, cores)
-    os.environ["OMP_NUM_THREADS"] = str(len(cores))
-    configure_jax(cpu_devices=len(cores))
+def _start_worker(devices: int) -> None:
+    """A local worker's start, before its JAX: as many CPU devices and OpenMP threads as its
+    share of the cores. Not pinned to cores: on a shared machine, pinned workers measured
+    slower (benchmarks/sweep_workers.py)."""
+    os.environ["OMP_NUM_THREADS"] = str(devices)
+    configure_jax(cpu_devices=devices)
 
 
 def run_local(
@@ -87,11 +86,11 @@ def run_local(
     from evoac.envs import EvoacError
 
     context = multiprocessing.get_context("spawn")  # JAX's threads do not survive a fork
-    core_sets = context.Queue()
-    for cores in worker_cores(workers):
-        core_sets.put(cores)
     with ProcessPoolExecutor(
-        workers, mp_context=context, initializer=_pin_worker, initargs=(core_sets,)
+        workers,
+        mp_context=context,
+        initializer=_start_worker,
+        initargs=(worker_devices(workers),),
     ) as pool:
         futures = {pool.submit(run_group, group, sweep_dir): group for group in groups}
         try:
