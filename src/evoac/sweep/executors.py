@@ -1,0 +1,196 @@
+"""Running a sweep's trials: `run_group` runs trials one after the other in this process; the
+executors hand groups of trials to it in worker processes.
+
+- local: `workers` 1 runs the groups here; more spawn that many processes (concurrent.futures),
+  each with as many CPU devices and OpenMP threads as its share of this process's cores, set
+  before its JAX starts, so that the processes do not fight over cores (XLA runs a device's
+  program on about one core).
+- ray: one Ray task per group, `max_retries` times retried when its worker dies; the retry
+  resumes each trial from its run directory's checkpoint (`evoac.runner.train(resume=True)`).
+
+This module imports no JAX: a spawned worker sets its devices up before JAX starts.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from evoac.jax_setup import configure_jax
+
+if TYPE_CHECKING:
+    from evoac.sweep.spec import Trial
+
+TRIALS_DIR = "trials"
+MAX_RETRIES = 3
+"""How often Ray runs a group again after its worker died."""
+
+
+def trial_dir(sweep_dir: Path, trial: Trial) -> Path:
+    return Path(sweep_dir) / TRIALS_DIR / trial.name
+
+
+def run_group(trials: Sequence[Trial], sweep_dir: Path) -> list[str]:
+    """Train `trials` one after the other, each into its run directory under `sweep_dir`
+    (continued from its checkpoint, or left as it is if finished); return their names.
+
+    The unit of work an executor hands a worker. Trials of one `Trial.batch_key` differ only
+    in their algorithm's fields: a batched program could train such a group at once."""
+    from evoac.runner import train
+
+    for trial in trials:
+        run, config = trial.configure()
+        train(run, config, trial_dir(sweep_dir, trial), progress=False, resume=True)
+    return [trial.name for trial in trials]
+
+
+def plan_groups(trials: Sequence[Trial]) -> list[list[Trial]]:
+    """The groups the executors hand out: one trial each, so that every worker has work."""
+    return [[trial] for trial in trials]
+
+
+def worker_devices(workers: int) -> int:
+    """Each local worker's CPU devices: its share of this process's cores (at least one)."""
+    return max(1, len(os.sched_getaffinity(0)) // workers)
+
+
+def _start_worker(devices: int) -> None:
+    """A local worker's start, before its JAX: as many CPU devices and OpenMP threads as its
+    share of the cores. Not pinned to cores: on a shared machine, pinned workers measured
+    slower (benchmarks/sweep_workers.py)."""
+    os.environ["OMP_NUM_THREADS"] = str(devices)
+    configure_jax(cpu_devices=devices)
+
+
+def run_local(
+    groups: Sequence[list[Trial]],
+    sweep_dir: Path,
+    workers: int,
+    on_done: Callable[[list[Trial]], None],
+) -> None:
+    """Run `groups` here (`workers` 1) or in `workers` spawned processes; `on_done(group)`
+    after each, in the order they end."""
+    if workers <= 1:
+        for group in groups:
+            run_group(group, sweep_dir)
+            on_done(group)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    from evoac.envs import EvoacError
+
+    context = multiprocessing.get_context("spawn")  # JAX's threads do not survive a fork
+    with ProcessPoolExecutor(
+        workers,
+        mp_context=context,
+        initializer=_start_worker,
+        initargs=(worker_devices(workers),),
+    ) as pool:
+        futures = {pool.submit(run_group, group, sweep_dir): group for group in groups}
+        try:
+            for future in as_completed(futures):
+                future.result()
+                on_done(futures[future])
+        except BrokenProcessPool:
+            raise EvoacError(
+                f"a worker process died; continue the sweep with evoac sweep --resume {sweep_dir}"
+            ) from None
+        finally:
+            for future in futures:
+                future.cancel()
+
+
+def connect_ray(address: str | None):  # noqa: ANN201 - the ray module
+    """Ray, connected to the cluster at `address` ("auto": the running one; None: the
+    running one, else a new local one); one-line `EvoacError`s where there is none."""
+    from evoac.envs import EvoacError
+
+    if address not in (None, "auto"):
+        _check_reachable(address)
+    try:
+        import ray
+    except ImportError:
+        raise EvoacError(
+            "--executor ray needs Ray: pip install 'evoac[cluster]' (in a clone: "
+            "pip install -e '.[cluster]')"
+        ) from None
+    if ray.is_initialized():
+        return ray
+    try:
+        with warnings.catch_warnings():  # JAX's warning on fork: Ray's subprocesses exec at once
+            warnings.filterwarnings("ignore", "os.fork", RuntimeWarning)
+            ray.init(address=address, logging_level="warning")
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        detail = " ".join(str(err).split()).split(". ")[0]
+        raise EvoacError(f"--ray-address {address}: no Ray cluster found ({detail})") from None
+    return ray
+
+
+def _check_reachable(address: str) -> None:
+    """A HOST:PORT that takes no TCP connection within seconds: one line, before Ray's own
+    attempts (which retry for a minute)."""
+    from evoac.envs import EvoacError
+
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise EvoacError(f"--ray-address {address!r} is not allowed; expected auto or HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as err:
+        raise EvoacError(
+            f"--ray-address {address} is unreachable ({err.strerror or err}); start the "
+            "cluster (ray start --head) or leave --ray-address out for a local one"
+        ) from None
+
+
+def _ray_group(records: list[dict], sweep_dir: str, cpus: int) -> list[str]:
+    """A Ray task: its CPU devices set, then the group. The trials come as records, whose
+    unpickling imports nothing: JAX starts only after `configure_jax`, in a fresh worker."""
+    configure_jax(cpu_devices=cpus)
+    from evoac.sweep.spec import Trial
+
+    return run_group([Trial.from_record(r) for r in records], Path(sweep_dir))
+
+
+def run_ray(
+    groups: Sequence[list[Trial]],
+    sweep_dir: Path,
+    ray,  # noqa: ANN001 - the module `connect_ray` returned
+    cpus_per_group: int,
+    on_done: Callable[[list[Trial]], None],
+) -> None:
+    """One Ray task per group (`cpus_per_group` CPUs and as many JAX devices each),
+    retried `MAX_RETRIES` times if its worker dies; `on_done(group)` after each."""
+    from evoac.envs import EvoacError
+
+    task = ray.remote(num_cpus=cpus_per_group, max_retries=MAX_RETRIES)(_ray_group)
+    where = str(Path(sweep_dir).resolve())  # the workers' own directory may be another
+    pending = {
+        task.remote([t.to_record() for t in group], where, cpus_per_group): group
+        for group in groups
+    }
+    try:
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            try:
+                ray.get(ref)
+            except ray.exceptions.RayTaskError as err:
+                cause = err.cause if isinstance(err.cause, Exception) else None
+                if isinstance(cause, EvoacError):
+                    raise EvoacError(str(cause)) from None
+                raise
+            except ray.exceptions.RayError as err:
+                raise EvoacError(
+                    f"a Ray task failed {MAX_RETRIES + 1} times ({type(err).__name__}); "
+                    f"continue the sweep with evoac sweep --resume {sweep_dir}"
+                ) from None
+            on_done(pending.pop(ref))
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
