@@ -4,6 +4,8 @@ whole-episode rollouts.
 - `evoac.envs.specs`: `EvoacError`, `EnvSpec`, `ACTION_SPACES`, the `ENV_SPECS` registry
   (`register_env`, `gymnasium_twins`, `get_env_spec`, `make_env`), `env_dims` and the bounds
   helpers, the `ClipActions` wrapper, and the lazy import of seaborn (before gymnax's).
+- `evoac.envs.brax`: the `brax/NAME` specs (registered here) and `BraxEnv`, Brax behind
+  gymnax's interface; Brax itself is imported only when such an env is built.
 - `evoac.envs.rollouts`: `Trajectory`, `rollout`, `episode_returns` and the queue of
   `queued_episode_returns`, with their `custom_vmap` helpers (`_any_lane`, `_write_row`).
 
@@ -30,6 +32,7 @@ from evoac.envs.specs import (
 
 # isort: split
 # specs first: it defers seaborn's import before anything imports gymnax.
+from evoac.envs.brax import BRAX_SPECS
 from evoac.envs.rollouts import (
     QUEUE_BLOCK,
     QUEUE_MIN_LANES,
@@ -39,6 +42,8 @@ from evoac.envs.rollouts import (
     queued_episode_returns,
     rollout,
 )
+
+ENV_SPECS.update(BRAX_SPECS)  # listed and resolved like the built-in ids; Brax loads on use
 
 __all__ = [
     "ACTION_SPACES",

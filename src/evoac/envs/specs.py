@@ -387,22 +387,25 @@ def gymnasium_twins() -> list[EnvSpec]:
 def get_env_spec(env_id: str) -> EnvSpec:
     """The spec of `env_id`: every `--env` is resolved here.
 
-    A registered id; else `gymnasium/ID`, Gymnasium's `ID` stepped on the host
-    (`evoac.envs.host`); else `package.module:make`, whose module is imported and whose `make`
-    is registered under that id on first use (its `USER_ENV_SETTINGS` read from attributes
-    of `make`); else a one-line EvoacError listing the valid ids.
+    A registered id (the `brax/NAME` ones among them); else `gymnasium/ID`, Gymnasium's `ID`
+    stepped on the host (`evoac.envs.host`); else `brax/NAME@BACKEND`, a Brax env on another
+    physics backend (`evoac.envs.brax`); else `package.module:make`, whose module is imported
+    and whose `make` is registered under that id on first use (its `USER_ENV_SETTINGS` read
+    from attributes of `make`); else a one-line EvoacError listing the valid ids.
     """
     spec = ENV_SPECS.get(env_id)
-    from evoac.envs import host  # host imports this module
+    from evoac.envs import brax, host  # they import this module
 
     if spec is None and isinstance(env_id, str) and env_id.startswith(host.PREFIX):
         return host.gymnasium_spec(env_id)
+    if spec is None and isinstance(env_id, str) and env_id.startswith(brax.PREFIX):
+        return brax.brax_spec(env_id)
     if spec is None and isinstance(env_id, str) and ":" in env_id:
         spec = _register_from_module(env_id)
     if spec is None:
         raise EvoacError(
             f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_SPECS)}, "
-            "gymnasium/ID for any Gymnasium env stepped on the host, or "
+            "gymnasium/ID for any Gymnasium env stepped on the host, brax/NAME@BACKEND, or "
             "package.module:make for your own JAX env"
         )
     return spec
