@@ -102,6 +102,7 @@ def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_list
     monkeypatch,
 ):
     monkeypatch.setattr(specs, "ENV_SPECS", dict(ENV_SPECS))
+    twins_before = gymnasium_twins()
     spec = register_env(
         EnvSpec(
             "ShortPole-v0",
@@ -118,7 +119,7 @@ def test_an_env_without_a_gymnasium_twin_builds_and_is_left_out_of_the_twin_list
     env, params, got = make_env("ShortPole-v0")
     assert got is spec and params.max_steps_in_episode == 50
     twins = gymnasium_twins()
-    assert spec not in twins and len(twins) == len(specs.ENV_SPECS) - 1
+    assert spec not in twins and twins == twins_before
     _, lengths = jax.jit(lambda k: episode_returns(env, params, balancing_policy, k, 50, 4))(
         jax.random.PRNGKey(0)
     )

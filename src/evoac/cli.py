@@ -443,14 +443,18 @@ def _strategy_algorithms() -> list[str]:
 
 def list_all() -> None:
     """List algorithms, environments, presets and ES strategies."""
+    from evoac.envs import brax
     from evoac.envs.specs import ENV_SPECS
     from evoac.registry import ALGORITHMS
     from evoac.strategies import STRATEGY_DESCRIPTIONS
 
     entries = ALGORITHMS.items()
     _print_table("algorithms:", [(name, entry.description) for name, entry in entries])
+    missing = "" if brax.brax_installed() else f"; brax/ needs {brax.INSTALL_HINT}"
     _print_table(
-        "environments:",
+        f"environments (brax/NAME@BACKEND: on Brax's {', '.join(brax.BACKENDS[1:-1])} or "
+        f"{brax.BACKENDS[-1]} "
+        f"physics{missing}):",
         [
             (
                 env_id,

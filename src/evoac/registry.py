@@ -43,7 +43,8 @@ class AlgorithmEntry:
     candidates, E-A2C's selection episodes) act greedily; None: every episode samples."""
     env_presets: dict[str, str] = field(default_factory=dict)
     """For an algorithm with no `paper` preset: the preset `paper` stands for on each env id
-    (`"*"`: every other env)."""
+    (a key ending in `*`: the ids it prefixes, the longest such key winning; `"*"`: every
+    other env)."""
 
 
 ALGORITHMS: dict[str, AlgorithmEntry] = {}
@@ -102,6 +103,25 @@ _PENDULUM_PPO_TEXT = (
     "rewards scaled by the return's std, no entropy bonus or value clipping, 32x32 tanh"
 )
 
+# CleanRL's ppo_continuous_action.py (MuJoCo: 2048-step rollouts, 32 minibatches, 10 epochs,
+# Adam 3e-4 annealed, no entropy bonus, observations and rewards normalised), its rollout
+# spread over 16 envs of 128 steps, which JAX steps side by side; annealed over 1M steps.
+_BRAX_PPO = {
+    "num_envs": 16,
+    "num_steps": 128,
+    "learning_rate": 3e-4,
+    "anneal_iterations": 1_000_000 // (16 * 128),
+    "num_minibatches": 32,
+    "update_epochs": 10,
+    "ent_coef": 0.0,
+    "obs_norm": True,
+    "norm_reward": True,
+}
+_BRAX_PPO_TEXT = (
+    "Brax envs: 16 envs x 128 steps, 10 epochs x 32 minibatches, Adam 3e-4 annealed over 1M "
+    "steps, observations and rewards normalised, no entropy bonus (CleanRL ppo_continuous_action)"
+)
+
 
 def register(entry: AlgorithmEntry) -> AlgorithmEntry:
     ALGORITHMS[entry.name] = entry
@@ -129,14 +149,15 @@ register(
         description="proximal policy optimisation, CleanRL's classic-control settings",
         config_cls=PPOConfig,
         build=PPO,
-        presets={"cleanrl": {}, "pendulum": _PENDULUM_PPO},
+        presets={"cleanrl": {}, "pendulum": _PENDULUM_PPO, "brax": _BRAX_PPO},
         preset_descriptions={
             "cleanrl": "4 envs x 128 steps, 4 epochs x 4 minibatches, Adam 2.5e-4 annealed, "
             "clip 0.2, GAE 0.95, 64x64 tanh (CleanRL ppo.py); the default but on Pendulum-v1",
             "pendulum": f"{_PENDULUM_PPO_TEXT}; the default there",
+            "brax": f"{_BRAX_PPO_TEXT}; the default there",
         },
         # The paper has no PPO: a run that names no preset gets its env's.
-        env_presets={"Pendulum-v1": "pendulum", "*": "cleanrl"},
+        env_presets={"Pendulum-v1": "pendulum", "brax/*": "brax", "*": "cleanrl"},
         # About 1000 iterations (512k steps, CleanRL's 500k) on CartPole-v1, where an
         # iteration counts as max(1, 512 // horizon) = 1 episode in the runner's budget.
         default_max_episodes=1000,
@@ -289,7 +310,13 @@ def resolve_preset(algo: str, preset: str, env_id: str | None = None) -> str:
     entry = get_entry(algo)
     if preset != "paper" or preset in entry.presets or not entry.env_presets:
         return preset
-    return entry.env_presets.get(env_id or "", entry.env_presets["*"])
+    env_id = env_id or ""
+    if env_id in entry.env_presets:
+        return entry.env_presets[env_id]
+    prefixes = [
+        key for key in entry.env_presets if key.endswith("*") and env_id.startswith(key[:-1])
+    ]
+    return entry.env_presets[max(prefixes, key=len)]
 
 
 def build_config(

@@ -128,15 +128,15 @@ class BraxEnv(environment.Environment):
 def _spec(name: str, backend: str) -> EnvSpec:
     action_dims, solve_score, text = _ENVS[name]
     env_id = PREFIX + name + ("" if backend == DEFAULT_BACKEND else f"@{backend}")
-    solve = "solve score from Gymnasium's InvertedPendulum" if math.isfinite(solve_score) else ""
+    solve = "; Gymnasium's solve score" if math.isfinite(solve_score) else ""
     return EnvSpec(
         env_id,
         None,
         HORIZON,
         solve_score,
         solve_score,
-        f"Brax {name}: {text}, {action_dims} action{'s' * (action_dims > 1)}, {backend} "
-        f"backend{'; ' * bool(solve)}{solve}",
+        f"Brax {name}, {text} ({action_dims} action{'s' * (action_dims > 1)}), {backend} "
+        f"physics{solve}",
         action_space="continuous",
         action_dims=action_dims,
         factory=lambda: _make(env_id, name, backend),
