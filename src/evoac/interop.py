@@ -20,6 +20,7 @@ import jax
 import numpy as np
 
 from evoac.envs import EvoacError, episode_returns, get_env_spec, make_env
+from evoac.envs.host import close_host_envs
 from evoac.policy import Policy, TrainedRun, load_policy, load_run
 from evoac.runner import atomic_write
 
@@ -86,7 +87,7 @@ def gymnax_returns(
     trained: TrainedRun, episodes: int, eval_seed: int = 0, stochastic: bool = False
 ) -> np.ndarray:
     """`[seeds, episodes]` returns of every seed's final policy in the training env (gymnax)."""
-    env, env_params, spec = make_env(trained.run.env_id)
+    env, env_params, spec = make_env(trained.run.env_id, trained.run.vector_mode)
     actor, distribution = trained.algorithm.actor, trained.algorithm.distribution
 
     @jax.jit
@@ -97,10 +98,13 @@ def gymnax_returns(
         return episode_returns(env, env_params, policy, key, spec.horizon, episodes)[0]
 
     base = jax.random.PRNGKey(eval_seed)
-    rows = [
-        np.asarray(one_seed(trained.params_of(seed), jax.random.fold_in(base, seed)))
-        for seed in trained.seeds
-    ]
+    try:
+        rows = [
+            np.asarray(one_seed(trained.params_of(seed), jax.random.fold_in(base, seed)))
+            for seed in trained.seeds
+        ]
+    finally:
+        close_host_envs(env)
     return np.stack(rows)
 
 

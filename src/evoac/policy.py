@@ -135,7 +135,7 @@ def trained_run(
     """A run's final actors from its settings and the contents of its policy_params.msgpack
     (`path`: its directory, None for a run kept in memory)."""
     where = "the run" if path is None else f"run directory {str(path)!r}"
-    env, env_params, spec = make_env(run.env_id)
+    env, env_params, spec = make_env(run.env_id, run.vector_mode)
     algorithm = get_entry(run.algo).build(algo_config, env, env_params, spec.horizon)
     obs_dim, num_actions = env_dims(env, env_params)
     template = jax.eval_shape(algorithm.actor.init, jax.random.PRNGKey(0), jnp.zeros((obs_dim,)))

@@ -34,8 +34,8 @@ from __future__ import annotations
 
 import logging
 import math
+import pickle
 import threading
-import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -48,6 +48,19 @@ from gymnax.environments import environment, spaces
 
 from evoac.envs import specs
 from evoac.envs.specs import EnvSpec, EvoacError
+from evoac.gym_vector import (
+    VECTOR_MODES,
+    Call,
+    EnvCallError,
+    LocalEnvs,
+    WorkerEnvs,
+    make_gymnasium,
+)
+
+try:  # JAX >= 0.7: a callback on the device's own buffers, with no copies into JAX arrays
+    from jax.experimental.buffer_callback import buffer_callback
+except ImportError:  # pragma: no cover - older JAX
+    buffer_callback = None
 
 PREFIX = "gymnasium/"
 """`--env gymnasium/ID` steps Gymnasium's `ID` on the host."""
@@ -63,19 +76,13 @@ class HostEnvState(struct.PyTreeNode):
     obs: jax.Array  # the last observation: where a lost episode ends (see `HostEnv.step`)
 
 
-def _make(gym_id: str) -> Any:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # e.g. CartPole-v0 "is out of date"
-        return gymnasium.make(gym_id, disable_env_checker=True)
-
-
-def gymnasium_spec(env_id: str) -> EnvSpec:
+def gymnasium_spec(env_id: str, vector_mode: str = "sync") -> EnvSpec:
     """The `EnvSpec` of `gymnasium/ID`: horizon from Gymnasium's time limit, thresholds from
     evoac's env of the same id where there is one, else Gymnasium's `reward_threshold` (none:
-    never hit, never solved)."""
+    never hit, never solved); its envs stepped as `vector_mode` says (`HostEnv.make`)."""
     gym_id = env_id[len(PREFIX) :]
     try:
-        env = _make(gym_id)
+        env = make_gymnasium(gym_id)
     except gymnasium.error.Error as err:
         raise EvoacError(
             f"--env {env_id}: Gymnasium has no environment {gym_id!r} ({err})"
@@ -114,7 +121,7 @@ def gymnasium_spec(env_id: str) -> EnvSpec:
         f"Gymnasium's {gym_id}, stepped on the host",
         confirm_episodes=twin.confirm_episodes if twin is not None else 0,
         gymnasium_id=gym_id,
-        factory=lambda: HostEnv.make(env_id),
+        factory=lambda: HostEnv.make(env_id, vector_mode),
         **actions,
     )
 
@@ -131,90 +138,116 @@ class _QuietHostEnvErrors(logging.Filter):
 _CALLBACK_LOGGER = logging.getLogger("jax._src.callback")
 _FAILURES: list[HostEnvError] = []  # the errors raised on the host, newest last
 _FAILURES_LOCK = threading.Lock()
+_CALLBACK_ERRORS = ("CpuCallback error", "Error when calling buffer callback")
+"""How XLA words an exception raised in a `pure_callback` and in a `buffer_callback`."""
 
 
 def host_env_failure(err: BaseException) -> HostEnvError | None:
     """The host env error that aborted a compiled program with `err`, if one did (and it is
     then forgotten)."""
     with _FAILURES_LOCK:
-        if not _FAILURES or "CpuCallback error" not in str(err):
+        if not _FAILURES or not any(text in str(err) for text in _CALLBACK_ERRORS):
             return None
         failure = _FAILURES[-1]
         _FAILURES.clear()
         return failure
 
 
-def _seed(key: np.ndarray) -> int:
-    """A Gymnasium seed from a raw JAX key (uint32[2])."""
-    return (int(key[0]) << 32) | int(key[1])
+def _seeds(keys: np.ndarray) -> list[int]:
+    """A Gymnasium seed per raw JAX key (`uint32[n, 2]`)."""
+    keys = np.asarray(keys).reshape(-1, 2).astype(np.uint64)
+    return ((keys[:, 0] << np.uint64(32)) | keys[:, 1]).tolist()
 
 
 class HostEnvPool:
-    """The Gymnasium envs of one `HostEnv`, one per lane, and the episode each one runs."""
+    """The Gymnasium envs of one `HostEnv`, one per lane, and the episode each one runs.
 
-    def __init__(self, env_id: str, make: Callable[[], Any], obs_dim: int, action_space: Any):
-        self.env_id, self._make = env_id, make
+    The envs themselves are `gym_vector.LocalEnvs` (`sync`) or `gym_vector.WorkerEnvs`
+    (`async`); this class hands out the lanes and keeps their episodes' serials and steps.
+    """
+
+    def __init__(self, env_id: str, envs: LocalEnvs | WorkerEnvs, obs_dim: int, action_space: Any):
+        self.env_id, self._envs = env_id, envs
         self.obs_dim, self._action_space = obs_dim, action_space
-        self._envs: list[Any] = []
         self._serials: list[int] = []
         self._running: list[bool] = []  # an episode is in progress
         self._episode_steps: list[int] = []
         self._free: list[int] = []  # lanes with no episode in progress
         self.host_steps = 0
+        self._closed = False
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
-        return len(self._envs)
+        return len(self._serials)
 
-    def _fail(self, call: str, lane: int, err: Exception) -> HostEnvError:
+    @property
+    def worker_pids(self) -> list[int]:
+        """The process ids of the async workers running now (none for sync)."""
+        return self._envs.worker_pids
+
+    def _fail(self, calls: list[Call], err: EnvCallError) -> HostEnvError:
+        lane = calls[err.position][1]
         self._running[lane] = False  # the env may be broken: its lane is never reused
-        if call == "reset":
-            where = "reset of an episode"
-        else:
+        self.host_steps += sum(call[0] == "step" for call in calls[: err.position])
+        if err.call == "step":
             where = f"step {self._episode_steps[lane] + 1} of an episode"
+        else:
+            where = f"{err.call} of an episode"
         failure = HostEnvError(
-            f"--env {self.env_id}: the env raised {type(err).__name__}: {err} in {call}() "
+            f"--env {self.env_id}: {err.what} in {err.call}() "
             f"({where}; {self.host_steps} env steps on the host so far)"
         )
         with _FAILURES_LOCK:
             _FAILURES.append(failure)
         return failure
 
-    def _new_episode(self, key: np.ndarray, lane: int | None = None) -> tuple[np.ndarray, int]:
+    def _run(self, calls: list[Call]) -> list:
+        try:
+            return self._envs.run(calls)
+        except EnvCallError as err:
+            raise self._fail(calls, err) from err
+
+    def _check_open(self) -> None:
+        if self._closed:  # e.g. a program still running after Ctrl-C ended its run
+            raise HostEnvError(f"--env {self.env_id}: its envs were closed")
+
+    def _start_episode(self, lane: int | None = None) -> tuple[int, int]:
+        """`(lane, serial)` of a new episode, in `lane` or in a free (or new) one."""
         if lane is None:
             if self._free:
                 lane = self._free.pop()
             else:
-                lane = len(self._envs)
-                self._envs.append(self._make())
+                lane = len(self._serials)
+                self._envs.add()
                 self._serials.append(0)
                 self._running.append(False)
                 self._episode_steps.append(0)
         self._serials[lane] = (self._serials[lane] + 1) % 2**31
         self._episode_steps[lane] = 0
-        try:
-            obs, _ = self._envs[lane].reset(seed=_seed(key))
-        except Exception as err:
-            raise self._fail("reset", lane, err) from err
         self._running[lane] = True
-        return np.asarray(obs, np.float32).reshape(-1), lane
+        return lane, self._serials[lane]
 
-    def _action(self, action: np.ndarray) -> Any:
+    def _actions(self, actions: np.ndarray, n: int) -> list:
         space = self._action_space
         if isinstance(space, gymnasium.spaces.Discrete):
-            return int(action) + int(space.start)
-        return np.asarray(action, space.dtype).reshape(space.shape)
+            return (np.asarray(actions).reshape(n).astype(np.int64) + int(space.start)).tolist()
+        rows = np.asarray(actions, space.dtype).reshape(n, *space.shape)
+        return list(rows)
 
     def reset(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A new episode per key (`[..., 2]`): `(obs [..., obs_dim], handles [..., 2])`."""
         batch = keys.shape[:-1]
-        flat = np.asarray(keys).reshape(-1, 2)
-        obs = np.zeros((len(flat), self.obs_dim), np.float32)
-        handles = np.zeros((len(flat), 2), np.int32)
+        seeds = _seeds(keys)
+        obs = np.zeros((len(seeds), self.obs_dim), np.float32)
+        handles = np.zeros((len(seeds), 2), np.int32)
         with self._lock:
-            for i, key in enumerate(flat):
-                obs[i], lane = self._new_episode(key)
-                handles[i] = lane, self._serials[lane]
+            self._check_open()
+            calls = []
+            for i, seed in enumerate(seeds):
+                handles[i] = lane, _ = self._start_episode()
+                calls.append(("reset", lane, seed))
+            for i, first in enumerate(self._run(calls)):
+                obs[i] = first
         return obs.reshape(*batch, self.obs_dim), handles.reshape(*batch, 2)
 
     def step(
@@ -231,10 +264,9 @@ class HostEnvPool:
         """
         batch = handles.shape[:-1]
         flat = np.asarray(handles).reshape(-1, 2)
-        actions = np.asarray(actions).reshape(len(flat), *np.shape(actions)[len(batch) :])
-        auto_reset = reset_keys is not None
-        keys = np.asarray(reset_keys).reshape(-1, 2) if auto_reset else None
         n = len(flat)
+        auto_reset = reset_keys is not None
+        seeds = _seeds(reset_keys) if auto_reset else [None] * n
         obs = np.zeros((n, self.obs_dim), np.float32)
         final_obs = np.zeros((n, self.obs_dim), np.float32)
         out_handles = flat.copy()
@@ -243,36 +275,40 @@ class HostEnvPool:
         truncated = np.zeros(n, bool)
         lost = np.zeros(n, bool)
         with self._lock:
-            for i, (lane, serial) in enumerate(flat):
-                lane = int(lane)
-                live = (
-                    0 <= lane < len(self._envs)
-                    and self._serials[lane] == serial
-                    and self._running[lane]
+            self._check_open()
+            serials, running, lanes = self._serials, self._running, len(self._serials)
+            todo, calls = [], []
+            for i, (lane, serial, action) in enumerate(
+                zip(
+                    flat[:, 0].tolist(), flat[:, 1].tolist(), self._actions(actions, n), strict=True
                 )
-                if not live:
-                    if auto_reset:
-                        obs[i], new_lane = self._new_episode(keys[i])
-                        out_handles[i] = new_lane, self._serials[new_lane]
-                        truncated[i] = lost[i] = True
-                    else:
-                        terminated[i] = True
+            ):
+                if 0 <= lane < lanes and serials[lane] == serial and running[lane]:
+                    calls.append(("step", lane, action, seeds[i]))
+                elif auto_reset:
+                    out_handles[i] = lane, _ = self._start_episode()
+                    calls.append(("reset", lane, seeds[i]))
+                    truncated[i] = lost[i] = True
+                else:
+                    terminated[i] = True
                     continue
-                try:
-                    step = self._envs[lane].step(self._action(actions[i]))
-                except Exception as err:
-                    raise self._fail("step", lane, err) from err
+                todo.append(i)
+            for i, call, result in zip(todo, calls, self._run(calls), strict=True):
+                if call[0] == "reset":
+                    obs[i] = result
+                    continue
+                lane = call[1]
+                next_obs, reward, term, trunc, first = result
                 self.host_steps += 1
                 self._episode_steps[lane] += 1
-                next_obs, reward, term, trunc, _ = step
-                obs[i] = final_obs[i] = np.asarray(next_obs, np.float32).reshape(-1)
+                obs[i] = final_obs[i] = next_obs
                 rewards[i], terminated[i], truncated[i] = reward, term, trunc and not term
                 if term or trunc:
-                    self._running[lane] = False
-                    if auto_reset:
-                        obs[i], _ = self._new_episode(keys[i], lane)
-                        out_handles[i, 1] = self._serials[lane]
+                    if auto_reset:  # reset in its lane by the same call
+                        obs[i] = first
+                        out_handles[i, 1] = self._start_episode(lane)[1]
                     else:
+                        running[lane] = False
                         self._free.append(lane)
 
         def shaped(x: np.ndarray) -> np.ndarray:
@@ -284,10 +320,41 @@ class HostEnvPool:
         return tuple(shaped(x) for x in results)
 
     def close(self) -> None:
+        """Close the envs (async: end the workers); the pool takes no calls after this."""
         with self._lock:
-            for env in self._envs:
-                env.close()
-            self._envs.clear()
+            self._closed = True
+            self._envs.close()
+
+
+FAST_CALLBACKS = buffer_callback is not None
+"""Call the host through `buffer_callback` on CPU (else, and with this False: through
+`jax.pure_callback`, the plain path the tests compare it with)."""
+
+
+def host_call(fn: Callable[..., tuple], shapes: tuple, *args: jax.Array) -> tuple:
+    """`fn(*numpy args) -> tuple of numpy arrays` called on the host from compiled code, one
+    call for a whole vmapped batch (`vmap_method="broadcast_all"`).
+
+    `jax.pure_callback` copies every argument into a JAX array before calling `fn` (about
+    10 us an argument on CPU); `buffer_callback` hands `fn` views of XLA's own buffers and
+    takes its results by writing into the output buffers, for about 3 us a call.
+    """
+    if FAST_CALLBACKS and jax.default_backend() == "cpu":
+
+        def in_place(ctx: Any, outs: tuple, *ins: Any) -> None:
+            for out, result in zip(outs, fn(*(np.asarray(x) for x in ins)), strict=True):
+                np.asarray(out)[...] = result
+
+        return tuple(buffer_callback(in_place, shapes, vmap_method="broadcast_all")(*args))
+    return jax.pure_callback(fn, shapes, *args, vmap_method="broadcast_all")
+
+
+def close_host_envs(env: Any) -> None:
+    """Close the Gymnasium envs of `env` if it steps them on the host (async: end its worker
+    processes); any other env is left alone."""
+    pool = getattr(env, "pool", None)  # through wrappers such as `ClipActions`
+    if isinstance(pool, HostEnvPool):
+        pool.close()
 
 
 def _raw_key(key: jax.Array) -> jax.Array:
@@ -299,23 +366,39 @@ def _raw_key(key: jax.Array) -> jax.Array:
 class HostEnv(environment.Environment):
     """A Gymnasium env behind gymnax's interface, stepped on the host (module docstring)."""
 
-    def __init__(self, env_id: str, gym_id: str, probe: Any):
+    def __init__(self, env_id: str, gym_id: str, probe: Any, vector_mode: str = "sync"):
         super().__init__()
         self.env_id, self.gym_id = env_id, gym_id
         self.limit = probe.spec.max_episode_steps
         self._obs_space, self._action_space = probe.observation_space, probe.action_space
         self.obs_dim = int(math.prod(self._obs_space.shape))
-        self.pool = HostEnvPool(env_id, lambda: _make(gym_id), self.obs_dim, self._action_space)
+        gym_spec = probe.spec
+        if vector_mode == "async":
+            try:
+                WorkerEnvs.check_sendable(gym_spec)
+            except (pickle.PicklingError, TypeError, AttributeError) as err:
+                raise EvoacError(
+                    f"--vector-mode async: --env {env_id} cannot be sent to a worker process "
+                    f"({err}); register it with an importable entry point ('module:Class')"
+                ) from None
+            envs = WorkerEnvs(gym_spec)
+        else:
+            envs = LocalEnvs(gym_spec)
+        self.vector_mode = vector_mode
+        self.pool = HostEnvPool(env_id, envs, self.obs_dim, self._action_space)
         if not any(isinstance(f, _QuietHostEnvErrors) for f in _CALLBACK_LOGGER.filters):
             _CALLBACK_LOGGER.addFilter(_QuietHostEnvErrors())
 
     @classmethod
-    def make(cls, env_id: str) -> tuple[HostEnv, environment.EnvParams]:
-        """`(env, env_params)` of `gymnasium/ID` (an `EnvFactory`)."""
+    def make(cls, env_id: str, vector_mode: str = "sync") -> tuple[HostEnv, environment.EnvParams]:
+        """`(env, env_params)` of `gymnasium/ID` (an `EnvFactory`), its envs stepped in this
+        process (`sync`) or in worker processes (`async`)."""
+        if vector_mode not in VECTOR_MODES:
+            raise EvoacError(f"--vector-mode={vector_mode} is not one of {', '.join(VECTOR_MODES)}")
         gym_id = env_id[len(PREFIX) :]
-        probe = _make(gym_id)
+        probe = make_gymnasium(gym_id)
         try:
-            env = cls(env_id, gym_id, probe)
+            env = cls(env_id, gym_id, probe, vector_mode)
         finally:
             probe.close()
         return env, env.default_params
@@ -353,9 +436,7 @@ class HostEnv(environment.Environment):
 
     def reset_env(self, key: jax.Array, params: Any) -> tuple[jax.Array, HostEnvState]:
         shapes = (self._obs_shape(), jax.ShapeDtypeStruct((2,), jnp.int32))
-        obs, handle = jax.pure_callback(
-            self.pool.reset, shapes, _raw_key(key), vmap_method="broadcast_all"
-        )
+        obs, handle = host_call(self.pool.reset, shapes, _raw_key(key))
         return obs, HostEnvState(handle, jnp.bool_(False), obs)
 
     def reset(self, key: jax.Array, params: Any = None) -> tuple[jax.Array, HostEnvState]:
@@ -369,10 +450,9 @@ class HostEnv(environment.Environment):
     def step_env(
         self, key: jax.Array, state: HostEnvState, action: jax.Array, params: Any
     ) -> tuple[jax.Array, HostEnvState, jax.Array, jax.Array, dict]:
-        obs, handle, reward, terminated, truncated, _ = jax.pure_callback(
-            self.pool.step, self._step_shapes(), state.handle, action,
-            vmap_method="broadcast_all",
-        )  # fmt: skip
+        obs, handle, reward, terminated, truncated, _ = host_call(
+            self.pool.step, self._step_shapes(), state.handle, action
+        )
         return obs, HostEnvState(handle, truncated, obs), reward, terminated, {}
 
     def step(
@@ -382,10 +462,9 @@ class HostEnv(environment.Environment):
         the next episode in the same call (`info["final_observation"]`: its last one)."""
         _, reset_key = jax.random.split(_raw_key(key))
         shapes = (*self._step_shapes(), self._obs_shape())
-        obs, handle, reward, terminated, truncated, lost, final_obs = jax.pure_callback(
-            self.pool.step, shapes, state.handle, action, reset_key,
-            vmap_method="broadcast_all",
-        )  # fmt: skip
+        obs, handle, reward, terminated, truncated, lost, final_obs = host_call(
+            self.pool.step, shapes, state.handle, action, reset_key
+        )
         # A lost episode ends where it was: its value is bootstrapped from its last observation.
         final_obs = jnp.where(lost, state.obs, final_obs)
         info = {"terminated": terminated, "truncated": truncated, "final_observation": final_obs}
@@ -396,4 +475,5 @@ class HostEnv(environment.Environment):
         return state.truncated
 
     def close(self) -> None:
+        """Close its envs (async: end its worker processes); it takes no calls after this."""
         self.pool.close()

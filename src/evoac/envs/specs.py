@@ -438,9 +438,19 @@ def _register_from_module(env_id: str) -> EnvSpec:
     return register_env(_user_env_spec(env_id, make, settings, where))
 
 
-def make_env(env_id: str) -> tuple[Any, Any, EnvSpec]:
-    """Return `(env, env_params, spec)`: `spec.make()` of `env_id`, its horizon applied."""
+def make_env(env_id: str, vector_mode: str = "sync") -> tuple[Any, Any, EnvSpec]:
+    """Return `(env, env_params, spec)`: `spec.make()` of `env_id`, its horizon applied;
+    `vector_mode` `async` steps a `gymnasium/ID` env in worker processes (`evoac.envs.host`)."""
     spec = get_env_spec(env_id)
+    if vector_mode != "sync":
+        from evoac.envs import host
+
+        if not env_id.startswith(host.PREFIX):
+            raise EvoacError(
+                f"--vector-mode {vector_mode} applies to gymnasium/ID envs; --env {env_id} "
+                "is stepped in JAX"
+            )
+        spec = host.gymnasium_spec(env_id, vector_mode)
     return (*spec.make(), spec)
 
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from evoac.algorithm import Algorithm, missing_members
 from evoac.config import validate
 from evoac.envs import EvoacError, make_env
+from evoac.envs.host import HostEnvPool
 from evoac.jax_setup import unsplit_cpu_hint
 from evoac.registry import get_entry
 from evoac.runner.plan import Plan, RunConfig, check_seeds
@@ -98,7 +99,7 @@ class Trainer(Program):
         self.algo_config = algo_config
         self.entry = get_entry(run.algo)
         check_seeds(run)
-        env, env_params, spec = make_env(run.env_id)
+        env, env_params, spec = make_env(run.env_id, run.vector_mode)
         algorithm = self.entry.build(algo_config, env, env_params, spec.horizon)
         if not isinstance(algorithm, Algorithm):  # a registration that misses the contract
             raise EvoacError(
@@ -134,6 +135,8 @@ class Trainer(Program):
     def program_key(self) -> tuple | None:
         """Trainers of the same class and settings build the same programs: the key of this
         one's compiled programs in the process (None if a config field is unhashable)."""
+        if isinstance(getattr(self.env, "pool", None), HostEnvPool):
+            return None  # its program calls this env's own envs, which the run closes at its end
         key = (type(self), self.run, self.algo_config)
         try:
             hash(key)

@@ -136,7 +136,18 @@ def resume(out: Path, progress: Any = True) -> dict:
         return _execute(trainer, status.out, status.record, progress, start, from_checkpoint=True)
 
 
-def _execute(
+def _execute(trainer: Trainer, *args: Any, **kwargs: Any) -> dict:
+    """`_run_chunks`, then the trainer's host envs closed however it ends (async: its worker
+    processes end with the run, on an error or Ctrl-C too)."""
+    from evoac.envs.host import close_host_envs
+
+    try:
+        return _run_chunks(trainer, *args, **kwargs)
+    finally:
+        close_host_envs(trainer.env)
+
+
+def _run_chunks(
     trainer: Trainer,
     out: Path | None,
     record: dict,

@@ -63,6 +63,12 @@ class RunConfig:
     devices: int = option(
         0, "devices the seeds are split over (0: the most, up to all, that divide the seeds)", low=0
     )
+    vector_mode: str = option(
+        "sync",
+        "how a gymnasium/ID env's copies are stepped: sync, in this process one after the "
+        "other; async, in worker processes (at most one per core) side by side",
+        choices=("sync", "async"),
+    )
     seed_group: int = option(
         0,
         "seeds a device steps side by side, group after group (0: up to 64 parallel "

@@ -102,9 +102,10 @@ def config_record(run: RunConfig, algo_config: Any) -> dict:
     }
 
 
-LATER_RUN_FIELDS = ("max_steps", "seed_ids")
-"""`RunConfig` fields added after runs were first written: at their default (0, empty) they
-fingerprint as a config.json without them, so that older runs still resume."""
+LATER_RUN_FIELDS = {"max_steps": 0, "seed_ids": (), "vector_mode": "sync"}
+"""`RunConfig` fields added after runs were first written, and their defaults: at their
+default (or empty) they fingerprint as a config.json without them, so that older runs still
+resume."""
 
 
 def config_digest(record: dict) -> str:
@@ -112,7 +113,11 @@ def config_digest(record: dict) -> str:
     `LATER_RUN_FIELDS`."""
     run = record.get("run")
     if isinstance(run, dict):
-        run = {k: v for k, v in run.items() if k not in LATER_RUN_FIELDS or v}
+        run = {
+            k: v
+            for k, v in run.items()
+            if k not in LATER_RUN_FIELDS or (v and v != LATER_RUN_FIELDS[k])
+        }
     canonical = json.dumps({"run": run, "algo_config": record.get("algo_config")}, sort_keys=True)
     return hashlib.sha256(canonical.encode()).hexdigest()
 
