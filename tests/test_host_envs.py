@@ -5,6 +5,7 @@ uninterrupted one."""
 
 import dataclasses
 import json
+import multiprocessing
 
 import gymnasium
 import jax
@@ -13,8 +14,9 @@ import numpy as np
 import pytest
 from gymnasium.envs.classic_control import CartPoleEnv
 
+from evoac import gym_vector
 from evoac.cli import main
-from evoac.envs import EvoacError, episode_returns, get_env_spec, make_env
+from evoac.envs import EvoacError, episode_returns, get_env_spec, host, make_env
 from evoac.envs.host import HostEnvError
 from evoac.registry import ALGORITHMS, build_config, get_entry
 from evoac.runner import CHECKPOINT_FILE, RunConfig, Trainer, resume, run_trainer, train
@@ -183,3 +185,100 @@ def test_a2c_learns_cartpole_v1_on_the_host(tmp_path):
         returns = curves["return_mean"][curves["seed"] == seed]
         assert returns[-50:].mean() > 2 * returns[:50].mean()
     assert json.loads((tmp_path / "summary.json").read_text())["env"] == "gymnasium/CartPole-v1"
+
+
+# ---- the fast path against the plain one ---------------------------------------------------
+
+
+def test_fast_callbacks_and_direct_time_limit_equal_the_plain_path(monkeypatch):
+    """`buffer_callback` and envs stepped under their time limit directly (the fast path)
+    give what `pure_callback` and Gymnasium's wrappers give, episodes and auto-resets alike."""
+
+    def policy(obs, key):  # mostly balancing: some episodes fall, some reach the time limit
+        balance = (obs[2] + obs[3] > 0).astype(jnp.int32)
+        return jnp.where(jax.random.bernoulli(key, 0.7), balance, 1 - balance)
+
+    def run():
+        env, env_params, spec = make_env(ENV_ID)
+
+        def auto_reset_steps(key):  # `step`, as PPO rolls out: 150 steps of 3 lanes
+            obs, state = jax.vmap(env.reset)(jax.random.split(key, 3))
+
+            def one(carry, step_key):
+                obs, state = carry
+                keys = jax.random.split(step_key, 3)
+                action = jax.vmap(policy)(obs, keys)
+                obs, state, reward, term, trunc, info = jax.vmap(env.step)(keys, state, action)
+                return (obs, state), (obs, reward, term, trunc, info["final_observation"])
+
+            return jax.lax.scan(one, (obs, state), jax.random.split(key, 150))[1]
+
+        key = jax.random.PRNGKey(5)
+        episodes = jax.jit(lambda k: episode_returns(env, env_params, policy, k, 60, 4))(key)
+        return jax.tree.map(np.asarray, (episodes, jax.jit(auto_reset_steps)(key)))
+
+    fast = run()
+    monkeypatch.setattr(host, "FAST_CALLBACKS", False)
+    monkeypatch.setattr(gym_vector, "STEP_UNWRAPPED", False)
+    plain = run()
+    jax.tree.map(np.testing.assert_array_equal, fast, plain)
+    truncated = fast[1][3]
+    assert truncated.any() and fast[1][2].any()  # both ends of an episode were exercised
+
+
+# ---- async: worker processes -----------------------------------------------------------------
+
+FLAKY_ID = "gymnasium/evoac-test/FlakyCartPole-v0"
+gymnasium.register(
+    FLAKY_ID[len("gymnasium/") :], entry_point="gym_test_envs:FlakyCartPole", max_episode_steps=60
+)
+ASYNC_ARGS = ["train", "a2c", "--env", FLAKY_ID, "--seeds", "2", "--max-episodes", "40"]
+ASYNC_ARGS += ["--eval-every", "8", "--eval-episodes", "2", "--chunk-blocks", "1", "--quiet"]
+ASYNC_ARGS += ["--no-early-stop"]
+
+
+def no_env_workers() -> bool:
+    return not [p for p in multiprocessing.active_children() if p.name == "evoac-env-worker"]
+
+
+def test_async_workers_fail_in_one_line_resume_and_train_as_sync(tmp_path, capsys, monkeypatch):
+    fail_file = tmp_path / "unplugged"
+    fail_file.touch()
+    monkeypatch.setenv("EVOAC_TEST_FAIL_FILE", str(fail_file))
+    out = tmp_path / "async"
+    with pytest.raises(SystemExit) as exit_info:
+        main([*ASYNC_ARGS, "--vector-mode", "async", "--out", str(out)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert f"--env {FLAKY_ID}: the env raised RuntimeError: sensor unplugged in step()" in err
+    assert "of an episode" in err and f"evoac train --resume {out}" in err
+    assert (out / CHECKPOINT_FILE).exists() and no_env_workers()
+    assert json.loads((out / "config.json").read_text())["run"]["vector_mode"] == "async"
+
+    fail_file.unlink()  # the user fixes the env
+    assert resume(out, progress=False)["resumes"] == 1
+    assert no_env_workers()
+    sync = tmp_path / "sync"
+    main([*ASYNC_ARGS, "--out", str(sync)])
+    # Episodes are seeded from JAX keys: where the envs run changes nothing.
+    assert (out / "curves.csv").read_text() == (sync / "curves.csv").read_text()
+
+
+def test_no_env_worker_outlives_ctrl_c(tmp_path, ctrl_c_after_first_checkpoint):
+    run = RunConfig(
+        algo="ppo", env_id=FLAKY_ID, num_seeds=1, max_episodes=0, max_steps=50 * 2 * 30,
+        eval_every=2, eval_episodes=1, chunk_blocks=1, vector_mode="async",
+    )  # fmt: skip
+    out = tmp_path / "run"
+    ctrl_c_after_first_checkpoint(lambda: train(run, small_config("ppo"), out=out), out)
+    assert no_env_workers()
+
+
+def test_vector_mode_is_for_gymnasium_envs(capsys):
+    for args in (["--vector-mode", "async"], ["--env", ENV_ID, "--vector-mode", "threads"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["train", "a2c", *args, "--quiet"])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "--vector-mode" in err, err

@@ -30,8 +30,9 @@ import multiprocessing
 import os
 import pickle
 import signal
+import threading
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import gymnasium
@@ -242,7 +243,12 @@ class WorkerEnvs:
         return EnvCallError(position, method, what)
 
     def close(self) -> None:
-        """End every worker (asked first, then terminated) and forget the lanes."""
+        """End every worker (asked first, then terminated) and forget the lanes; a Ctrl-C
+        meanwhile is raised once they are gone (it would otherwise leave them running)."""
+        with _ctrl_c_after():
+            self._end_workers()
+
+    def _end_workers(self) -> None:
         for pipe in self._pipes:
             with contextlib.suppress(BrokenPipeError, OSError):
                 pipe.send(None)
@@ -264,6 +270,23 @@ class WorkerEnvs:
     def worker_pids(self) -> list[int]:
         """The process ids of the running workers."""
         return [process.pid for process in self._processes]
+
+
+@contextlib.contextmanager
+def _ctrl_c_after() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) back until the block is done, then raise it; in threads other
+    than the main one, where Python takes no signals, nothing to hold."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pressed = []
+    previous = signal.signal(signal.SIGINT, lambda *_: pressed.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if pressed and callable(previous):
+        previous(signal.SIGINT, None)  # Python's own handler raises KeyboardInterrupt
 
 
 def _serve(pipe: Any, spec: gymnasium.envs.registration.EnvSpec) -> None:
