@@ -6,6 +6,8 @@ uninterrupted one."""
 import dataclasses
 import json
 import multiprocessing
+import threading
+import time
 
 import gymnasium
 import jax
@@ -241,19 +243,33 @@ def no_env_workers() -> bool:
     return not [p for p in multiprocessing.active_children() if p.name == "evoac-env-worker"]
 
 
+def unplug_after_first_checkpoint(out, fail_file) -> threading.Thread:
+    """Break the env (create `fail_file`) once `out` holds its first checkpoint."""
+
+    def watch():
+        while not (out / CHECKPOINT_FILE).exists():
+            time.sleep(0.002)
+        fail_file.touch()
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    return watcher
+
+
 def test_async_workers_fail_in_one_line_resume_and_train_as_sync(tmp_path, capsys, monkeypatch):
     fail_file = tmp_path / "unplugged"
-    fail_file.touch()
     monkeypatch.setenv("EVOAC_TEST_FAIL_FILE", str(fail_file))
     out = tmp_path / "async"
+    watcher = unplug_after_first_checkpoint(out, fail_file)
     with pytest.raises(SystemExit) as exit_info:
         main([*ASYNC_ARGS, "--vector-mode", "async", "--out", str(out)])
+    watcher.join()
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
     assert f"--env {FLAKY_ID}: the env raised RuntimeError: sensor unplugged in step()" in err
     assert "of an episode" in err and f"evoac train --resume {out}" in err
-    assert (out / CHECKPOINT_FILE).exists() and no_env_workers()
+    assert no_env_workers()
     assert json.loads((out / "config.json").read_text())["run"]["vector_mode"] == "async"
 
     fail_file.unlink()  # the user fixes the env

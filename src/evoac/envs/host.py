@@ -150,7 +150,12 @@ def host_env_failure(err: BaseException) -> HostEnvError | None:
             return None
         failure = _FAILURES[-1]
         _FAILURES.clear()
-        return failure
+    # JAX keeps the failed program's runtime token and waits on it again at exit, which would
+    # print the error a second time, as a traceback, after the one line.
+    tokens = getattr(getattr(jax._src, "dispatch", None), "runtime_tokens", None)
+    if tokens is not None:
+        tokens.clear()
+    return failure
 
 
 def _seeds(keys: np.ndarray) -> list[int]:
