@@ -127,7 +127,7 @@ def worker_sb3(
     if step_ms:  # a callable: SubprocVecEnv's workers do not have this process's registry
 
         def env_id():
-            return gymnasium.make(SLOW_ID)
+            return gymnasium.wrappers.TimeLimit(SlowCartPole(step_ms), 500)
 
     env = make_vec_env(env_id, n_envs=num_envs, seed=0, vec_env_cls=vec_env_cls)
     if algo == "a2c":
