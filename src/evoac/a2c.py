@@ -44,12 +44,18 @@ class A2CConfig(ActionSettings, ObsNormSettings):
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     critic_hidden: tuple[int, ...] = option((10,), "critic hidden layer sizes (paper: 10)", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
-    gamma: float = option(0.99, "discount factor", low=0.0, high=1.0)
-    actor_lr: float = option(0.01, "actor Adam learning rate", low=0.0, low_open=True)
-    critic_lr: float = option(0.01, "critic Adam learning rate", low=0.0, low_open=True)
+    gamma: float = option(0.99, "discount factor", low=0.0, high=1.0, batchable=True)
+    actor_lr: float = option(
+        0.01, "actor Adam learning rate", low=0.0, low_open=True, batchable=True
+    )
+    critic_lr: float = option(
+        0.01, "critic Adam learning rate", low=0.0, low_open=True, batchable=True
+    )
     episodes_per_update: int = option(1, "episodes sampled per gradient update", low=1)
-    entropy_coef: float = option(0.0, "weight of the policy entropy bonus", low=0.0)
-    value_coef: float = option(1.0, "weight of the value loss", low=0.0, low_open=True)
+    entropy_coef: float = option(0.0, "weight of the policy entropy bonus", low=0.0, batchable=True)
+    value_coef: float = option(
+        1.0, "weight of the value loss", low=0.0, low_open=True, batchable=True
+    )
     normalize_advantages: bool = option(False, "standardise advantages within a batch")
     bootstrap_truncation: bool = option(False, "bootstrap V(s_T) when the time limit cuts")
     max_grad_norm: float = option(0.0, "global gradient-norm clip (0: no clip)", low=0.0)
@@ -83,7 +89,10 @@ def discounted_returns(
         tails = jnp.where(truncated & ~terminated, bootstrap_values, 0.0)
         rewards = rewards + gamma * tails
     offsets = np.arange(horizon)[None, :] - np.arange(horizon)[:, None]  # k - t
-    discounts = np.where(offsets >= 0, float(gamma) ** np.maximum(offsets, 0), 0.0)
+    if isinstance(gamma, jax.Array):  # a batched trial's own gamma (`runner.batched`)
+        discounts = jnp.where(offsets >= 0, gamma ** np.maximum(offsets, 0), 0.0)
+    else:  # the powers in float64, rounded once
+        discounts = np.where(offsets >= 0, float(gamma) ** np.maximum(offsets, 0), 0.0)
     return rewards @ jnp.asarray(discounts.T, dtype=rewards.dtype)
 
 

@@ -46,12 +46,22 @@ def option(
     high: float | None = None,
     low_open: bool = False,
     choices: tuple[Any, ...] | None = None,
+    batchable: bool = False,
 ) -> Any:
     """A config field with its documentation and its allowed range or choices.
 
     `low` is inclusive unless `low_open` (then the value must be strictly greater).
+    `batchable`: a number that changes no shape and no Python control flow of the algorithm,
+    so trials that differ only in such fields train as one program (`runner.batched`).
     """
-    metadata = {"help": help, "low": low, "high": high, "low_open": low_open, "choices": choices}
+    metadata = {
+        "help": help,
+        "low": low,
+        "high": high,
+        "low_open": low_open,
+        "choices": choices,
+        "batchable": batchable,
+    }
     if isinstance(default, list | dict):
         raise TypeError("use tuples for sequence defaults so configs stay hashable")
     return dataclasses.field(default=default, metadata=metadata)

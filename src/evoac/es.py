@@ -40,7 +40,9 @@ class ESSettings(distributions.ActionSettings, PopulationSettings, ExplorationSe
 
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
-    learning_rate: float = option(0.001, "step size of the weighted update", low=0.0, low_open=True)
+    learning_rate: float = option(
+        0.001, "step size of the weighted update", low=0.0, low_open=True, batchable=True
+    )
     fitness_shaping: str = option(
         "zscore", "weights from returns (weighted ES)", choices=tuple(FITNESS_SHAPINGS)
     )

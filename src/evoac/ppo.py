@@ -62,20 +62,24 @@ class PPOConfig(ActionSettings, ObsNormSettings):
     activation: str = option("tanh", "hidden activation", choices=("relu", "tanh"))
     num_envs: int = option(4, "environments stepped side by side in a rollout", low=1)
     num_steps: int = option(128, "steps of each environment per rollout", low=1)
-    learning_rate: float = option(2.5e-4, "Adam learning rate", low=0.0, low_open=True)
+    learning_rate: float = option(
+        2.5e-4, "Adam learning rate", low=0.0, low_open=True, batchable=True
+    )
     anneal_lr: bool = option(True, "anneal the learning rate linearly towards 0")
     anneal_iterations: int = option(
         1000, "anneal_lr: iterations over which the rate falls to 0 (then stays)", low=1
     )
-    gamma: float = option(0.99, "discount factor", low=0.0, high=1.0)
-    gae_lambda: float = option(0.95, "GAE lambda", low=0.0, high=1.0)
+    gamma: float = option(0.99, "discount factor", low=0.0, high=1.0, batchable=True)
+    gae_lambda: float = option(0.95, "GAE lambda", low=0.0, high=1.0, batchable=True)
     num_minibatches: int = option(4, "minibatches per epoch", low=1)
     update_epochs: int = option(4, "passes over the rollout per iteration", low=1)
     norm_adv: bool = option(True, "standardise advantages within each minibatch")
-    clip_coef: float = option(0.2, "surrogate clipping coefficient", low=0.0, low_open=True)
+    clip_coef: float = option(
+        0.2, "surrogate clipping coefficient", low=0.0, low_open=True, batchable=True
+    )
     clip_vloss: bool = option(True, "clip the value loss around the rollout's values")
-    ent_coef: float = option(0.01, "weight of the entropy bonus", low=0.0)
-    vf_coef: float = option(0.5, "weight of the value loss", low=0.0, low_open=True)
+    ent_coef: float = option(0.01, "weight of the entropy bonus", low=0.0, batchable=True)
+    vf_coef: float = option(0.5, "weight of the value loss", low=0.0, low_open=True, batchable=True)
     max_grad_norm: float = option(0.5, "global gradient-norm clip (0: no clip)", low=0.0)
     norm_reward: bool = option(
         False,

@@ -392,6 +392,7 @@ class PopulationSettings:
         "paper strategy: std of the Gaussian noise on the actor's parameters (paper: 0.1)",
         low=0.0,
         low_open=True,
+        batchable=True,
     )
     strategy_std: float | None = option(
         None, "evosax strategy: initial std (none: its tuned default)", low=0.0, low_open=True

@@ -125,10 +125,10 @@ class Trainer(Program):
             sharding = self.plan.seed_sharding
             seeds = jax.ShapeDtypeStruct((len(self.seeds),), jnp.uint32)
             init = jax.jit(jax.vmap(self.init_carry), out_shardings=sharding)
-            init = init.lower(seeds).compile()
+            init = init.lower(seeds, *self.lane_args).compile()
             self.init_compile_s = time.perf_counter() - start
         _keep(_COMPILED_INITS, key, init)
-        return init(jnp.asarray(self.seeds, dtype=jnp.uint32))
+        return init(jnp.asarray(self.seeds, dtype=jnp.uint32), *self.lane_args)
 
     @property
     def program_key(self) -> tuple | None:
@@ -166,7 +166,7 @@ class Trainer(Program):
         self.compiled_ahead_s = _COMPILED_AHEAD_S.pop(key, 0.0) if key else 0.0
         if compiled is not None:
             return self._keep_compiled(compiled), None
-        return None, self.chunk_fn.lower(carries, jnp.int32(0))
+        return None, self.chunk_fn.lower(carries, jnp.int32(0), *self.lane_args)
 
     def _keep_compiled(self, compiled: Any) -> Any:
         _keep(_COMPILED_CHUNKS, self.program_key, compiled)
@@ -178,7 +178,7 @@ class Trainer(Program):
         sharding = self.plan.seed_sharding
         return jax.tree.map(
             lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=sharding),
-            jax.eval_shape(jax.vmap(self.init_carry), seeds),
+            jax.eval_shape(jax.vmap(self.init_carry), seeds, *self.lane_args),
         )
 
     def start(self) -> tuple[SeedCarry, Any, float]:

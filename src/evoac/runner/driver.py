@@ -216,7 +216,7 @@ def _execute(
         finished = None
         try:
             while compiled is not None and pending():
-                carries, out_chunk = compiled(carries, jnp.int32(next_block))
+                carries, out_chunk = compiled(carries, jnp.int32(next_block), *trainer.lane_args)
                 next_block += trainer.chunk_blocks
                 if finished is not None:
                     record_chunk(*finished)

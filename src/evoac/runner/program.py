@@ -7,6 +7,7 @@ Nothing here does I/O or keeps state between calls; `Trainer` (`compile.py`) bui
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -63,18 +64,31 @@ class Program:
     """The compiled program of one run: `algorithm.step` in iterations, blocks and chunks over
     the seeds of `plan`, with the evaluations between blocks.
 
-    `chunk_fn(carries, first_block)` is the jitted chunk (donating the carries): `chunk_blocks`
-    blocks of every seed, returning the new carries and the blocks' records, leading axes
-    `[block, seed]` (`[block, seed, iteration]` for the iteration records).
+    `chunk_fn(carries, first_block, *lane_args)` is the jitted chunk (donating the carries):
+    `chunk_blocks` blocks of every seed, returning the new carries and the blocks' records,
+    leading axes `[block, seed]` (`[block, seed, iteration]` for the iteration records).
+
+    `lane_values` holds, per seed, the values of the config fields that differ between the
+    trials of a batch (`runner.batched`), arrays with a leading axis [seed]; one trial has
+    none (`lane_args` is then empty) and builds its algorithm once.
     """
 
     def __init__(
-        self, run: RunConfig, env: Any, env_params: Any, spec: EnvSpec, algorithm: Any, plan: Plan
+        self,
+        run: RunConfig,
+        env: Any,
+        env_params: Any,
+        spec: EnvSpec,
+        algorithm: Any,
+        plan: Plan,
+        lane_values: dict[str, Any] | None = None,
     ):
         self.run = run
         self.env, self.env_params, self.spec = env, env_params, spec
         self.algorithm = algorithm
         self.plan = plan
+        self.lane_values = lane_values or {}
+        self.lane_args = (self.lane_values,) if self.lane_values else ()
         chunk = self._chunk
         if plan.num_devices > 1:
             # Each device runs the whole chunk on its own seeds: no communication, and a
@@ -82,17 +96,22 @@ class Program:
             chunk = jax.shard_map(
                 chunk,
                 mesh=plan.mesh,
-                in_specs=(P("seeds"), P()),
+                in_specs=(P("seeds"), P(), *[P("seeds")] * len(self.lane_args)),
                 out_specs=(P("seeds"), P(None, "seeds")),
                 check_vma=False,
             )
         self.chunk_fn = jax.jit(chunk, donate_argnums=0)
 
-    def init_carry(self, seed: jax.Array) -> SeedCarry:
+    def algorithm_for(self, lane_values: dict) -> Any:
+        """The algorithm one seed trains: this program's own, as one trial has no lane values
+        (a batch builds its lane's, `runner.batched.BatchedTrainer`)."""
+        return self.algorithm
+
+    def init_carry(self, seed: jax.Array, lane_values: dict | None = None) -> SeedCarry:
         init_key, train_key, eval_key = jax.random.split(jax.random.PRNGKey(seed), 3)
         zero = jnp.int32(0)
         return SeedCarry(
-            algo_state=self.algorithm.init(init_key),
+            algo_state=self.algorithm_for(lane_values or {}).init(init_key),
             train_key=train_key,
             eval_key=eval_key,
             iteration=zero,
@@ -122,12 +141,12 @@ class Program:
         host = {flag: np.asarray(getattr(carries, flag)) for flag in flags}
         return self._training(carries.replace(**host))
 
-    def _iteration(self, carry: SeedCarry, _) -> tuple[SeedCarry, dict]:
+    def _iteration(self, algorithm: Any, carry: SeedCarry, _) -> tuple[SeedCarry, dict]:
         key = jax.random.fold_in(carry.train_key, carry.iteration)
-        new_state, metrics = self.algorithm.step(carry.algo_state, key)
+        new_state, metrics = algorithm.step(carry.algo_state, key)
         active = self._training(carry)
         # Policy parameters and losses; other state (e.g. a parent fitness of -inf) may be infinite.
-        finite = _all_finite(self.algorithm.policy_params(new_state)) & _all_finite(metrics)
+        finite = _all_finite(algorithm.policy_params(new_state)) & _all_finite(metrics)
         keep = active & finite
         algo_state = jax.tree.map(
             lambda new, old: jnp.where(keep, new, old), new_state, carry.algo_state
@@ -182,10 +201,11 @@ class Program:
         )  # fmt: skip
         return returns.mean()
 
-    def _train_block(self, carry: SeedCarry) -> tuple[SeedCarry, dict]:
+    def _train_block(self, carry: SeedCarry, lane_values: dict) -> tuple[SeedCarry, dict]:
         """The block's training iterations; `evaluated` marks the seeds its evaluation scores."""
         was_training = self._training(carry)
-        carry, records = jax.lax.scan(self._iteration, carry, None, self.plan.iterations_per_block)
+        iteration = functools.partial(self._iteration, self.algorithm_for(lane_values))
+        carry, records = jax.lax.scan(iteration, carry, None, self.plan.iterations_per_block)
         return carry, {"iterations": records, "evaluated": was_training & ~carry.diverged}
 
     def _eval_block(
@@ -253,12 +273,16 @@ class Program:
         out = jax.lax.map(lambda a: group(*a), jax.tree.map(split, (carries, active, *args)))
         return jax.tree.map(merge, out)
 
-    def _chunk(self, carries: SeedCarry, first_block: jax.Array) -> tuple[SeedCarry, dict]:
+    def _chunk(
+        self, carries: SeedCarry, first_block: jax.Array, lane_values: dict | None = None
+    ) -> tuple[SeedCarry, dict]:
+        lane_values = lane_values or {}
+
         def body(carries, offset):
             block = first_block + offset
             training = jax.vmap(self._training)(carries) & (block < self.plan.total_blocks)
             carries, trained = self._in_groups(
-                jax.vmap(self._train_block), self.plan.seed_group, carries, training
+                jax.vmap(self._train_block), self.plan.seed_group, carries, training, lane_values
             )
             evaluated = trained["evaluated"]
             # The groups take only what the evaluation reads (slicing every leaf of the
