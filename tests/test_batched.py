@@ -6,6 +6,7 @@ import json
 
 import jax
 import pytest
+from test_cli import run_main
 
 import evoac
 from evoac.config import FieldError
@@ -104,3 +105,31 @@ def test_resuming_a_batch_resumes_all_its_trials(
         assert (out / "curves.csv").read_text() == files["curves.csv"]
         assert summary["per_seed"] == json.loads(files["summary.json"])["per_seed"]
     assert train_batched(RUN, configs, outs, progress=False, resume=True) == summaries
+
+
+@pytest.mark.parametrize(
+    ("batch", "message"),
+    [
+        ("actor_hidden=8,16", "--batch actor_hidden is not batchable for a2c"),
+        ("actor_lr=0.01,x", "--batch actor_lr='x' is not a valid float"),
+        ("actor_lr=", "--batch 'actor_lr=' is not of the form field=a,b,c"),
+        ("actor_lr=0.01,0.01", "gives a value more than once"),
+    ],
+)
+def test_train_batch_refuses_bad_input_in_one_line(tmp_path, batch, message):
+    code, _, err = run_main(["train", "a2c", "--batch", batch, "--out", str(tmp_path / "o")])
+    assert code == 2
+    assert err.count("\n") == 1 and message in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_train_batch_writes_a_run_directory_per_value(tmp_path):
+    args = ["train", "a2c", "--seeds", "2", "--max-episodes", "20", "--eval-every", "10"]
+    args += ["--eval-episodes", "3", "--quiet", "--out", str(tmp_path)]
+    code, printed, err = run_main([*args, "--batch", "gamma=0.9,0.99"])
+    assert code == 0, err
+    outs = [tmp_path / "gamma=0.9", tmp_path / "gamma=0.99"]
+    for out in outs:
+        assert evoac.load_run(out).summary["batch"]["fields"] == ["gamma"]
+        assert f"results: {out}" in printed
+    assert "(the batch's, shared by its 2 trials)" in printed

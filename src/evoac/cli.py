@@ -205,6 +205,10 @@ def train(
         ),
     ] = None,
     overwrite: Annotated[bool, typer.Option(help="replace the run already in --out")] = False,
+    batch: Annotated[
+        str | None,
+        typer.Option(metavar="FIELD=a,b,c", help="a run per value (OUT/FIELD=value), one program"),
+    ] = None,
     quiet: Annotated[bool, typer.Option(help="no progress bar")] = False,
     log: Annotated[
         str | None,
@@ -256,6 +260,14 @@ def train(
     run_config, config = configure(algo, run, overrides)
     if out is None:
         out = Path("runs") / f"{algo}-{_path_safe(run['env_id'])}-{datetime.now():%Y%m%d-%H%M%S}"
+    if batch is not None:
+        from evoac.runner.batched import train_batch_option
+
+        if overwrite or log:
+            raise EvoacError("--batch takes neither --overwrite nor --log; drop them")
+        for trial_out, summary in train_batch_option(run_config, config, batch, out, not quiet):
+            _print_summary(summary, trial_out)
+        return
     with _resume_hint_on_ctrl_c(out):
         result = train_configured(
             run_config,

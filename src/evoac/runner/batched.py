@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evoac.config import FieldError, validate
+from evoac.config import FieldError, apply_overrides, validate
 from evoac.envs import EvoacError
 from evoac.registry import get_entry, resolve_preset
 from evoac.runner import rundir
@@ -71,6 +71,39 @@ def varying_fields(algo: str, algo_configs: Sequence[Any]) -> tuple[str, ...]:
             )
         varying.append(field.name)
     return tuple(varying)
+
+
+def batch_configs(algo: str, algo_config: Any, item: str) -> tuple[str, list[Any]]:
+    """`--batch FIELD=a,b,c`: the field and `algo_config` with it at each value, in order;
+    one-line errors name `--batch`."""
+    name, sep, text = (part.strip() for part in item.partition("="))
+    values = [value.strip() for value in text.split(",") if value.strip()]
+    if not sep or not name or not values:
+        raise EvoacError(f"--batch {item!r} is not of the form field=a,b,c")
+    batchable = batchable_fields(algo)
+    if name not in batchable:
+        raise EvoacError(
+            f"--batch {name} is not batchable for {algo} (it changes array shapes or the "
+            f"program's control flow, or is no field); batchable: {', '.join(sorted(batchable))}"
+        )
+    try:
+        configs = [apply_overrides(algo_config, {name: value}) for value in values]
+    except FieldError as err:
+        raise EvoacError(f"--batch {err.named(lambda _cls, field: field)}") from None
+    numbers = [getattr(config, name) for config in configs]
+    if len(set(numbers)) < len(numbers):
+        raise EvoacError(f"--batch {item!r} gives a value more than once")
+    return name, configs
+
+
+def train_batch_option(
+    run: RunConfig, algo_config: Any, item: str, out: Path, progress: Any = True
+) -> list[tuple[Path, dict]]:
+    """`evoac train --batch FIELD=a,b,c --out OUT`: each value's run directory
+    (`OUT/FIELD=value`) and summary, trained as one batch."""
+    name, configs = batch_configs(run.algo, algo_config, item)
+    outs = [Path(out) / f"{name}={getattr(config, name)}" for config in configs]
+    return list(zip(outs, train_batched(run, configs, outs, progress), strict=True))
 
 
 class BatchedTrainer(Trainer):

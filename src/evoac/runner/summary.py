@@ -135,6 +135,8 @@ def _time_and_rates(summary: dict) -> str:
     benchmarks/README.md defines steady steps/s (wall time minus compile time)."""
     wall, compile_s = summary["wall_time_s"], summary["compile_time_s"]
     line = f"{wall:.1f} s wall, {compile_s:.1f} s of it compiling"
+    if "batch" in summary:  # the times of the whole batch; the rates are this trial's share
+        line += f" (the batch's, shared by its {summary['batch']['trials']} trials)"
     steps = summary.get("train_steps_total")
     if steps is None:  # a summary.json from before it was recorded
         return f"{line}; {_rate(summary['steps_per_s'])} env steps/s steady (compile excluded)"
