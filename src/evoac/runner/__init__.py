@@ -34,8 +34,11 @@ Modules, one job each (the names below are re-exported here):
               `inspect_run`
     progress  the progress bar
     driver    `train`, `run_trainer`, `resume`: the loop over chunks
+    batched   `train_batched`, `batchable_fields`: trials that differ only in batchable
+              numbers (learning rates, gamma, ...) as one program over trials x seeds
 """
 
+from evoac.runner.batched import batchable_fields, train_batched
 from evoac.runner.compile import (
     COMPILATION_CACHE_ENV,
     Trainer,
@@ -104,6 +107,7 @@ __all__ = [
     "SeedCarry",
     "Trainer",
     "atomic_write",
+    "batchable_fields",
     "build_summary",
     "check_out_dir",
     "check_seeds",
@@ -133,6 +137,7 @@ __all__ = [
     "step_bounds",
     "to_host",
     "train",
+    "train_batched",
     "train_in_memory",
     "versions",
 ]
