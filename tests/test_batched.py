@@ -5,6 +5,7 @@ import dataclasses
 import json
 
 import jax
+import numpy as np
 import pytest
 from test_cli import run_main
 
@@ -124,6 +125,9 @@ def test_train_batch_refuses_bad_input_in_one_line(tmp_path, batch, message):
 
 
 def test_train_batch_writes_a_run_directory_per_value(tmp_path):
+    """A batch over gamma agrees with the trial alone to rounding: the batch's float32 gamma
+    has other powers than float64's (benchmarks: at 0.99, the episodes of 4 seeds agree for
+    the first 183 to 200 of 200 iterations, then drift; at 0.9 they agree bitwise)."""
     args = ["train", "a2c", "--seeds", "2", "--max-episodes", "20", "--eval-every", "10"]
     args += ["--eval-episodes", "3", "--quiet", "--out", str(tmp_path)]
     code, printed, err = run_main([*args, "--batch", "gamma=0.9,0.99"])
@@ -133,3 +137,9 @@ def test_train_batch_writes_a_run_directory_per_value(tmp_path):
         assert evoac.load_run(out).summary["batch"]["fields"] == ["gamma"]
         assert f"results: {out}" in printed
     assert "(the batch's, shared by its 2 trials)" in printed
+    alone = evoac.train(
+        "a2c", seeds=2, max_episodes=20, eval_every=10, eval_episodes=3, gamma=0.99, progress=False
+    )
+    batched = evoac.load_run(outs[1]).curves
+    assert batched["return_mean"].size == 40  # 2 seeds x 20 iterations
+    np.testing.assert_allclose(batched["return_mean"], alone.curves["return_mean"], rtol=1e-6)

@@ -36,7 +36,7 @@ from evoac.envs import EvoacError
 from evoac.registry import get_entry, resolve_preset
 from evoac.runner import rundir
 from evoac.runner.compile import Trainer
-from evoac.runner.driver import _partial_summary
+from evoac.runner.driver import partial_summary
 from evoac.runner.history import CurvesFile, History
 from evoac.runner.plan import Plan, RunConfig
 from evoac.runner.program import Program, SeedCarry
@@ -199,9 +199,6 @@ class _BatchHistory:
             (i, s): row for i, h in enumerate(self.histories) for s, row in h.latest(share).items()
         }
 
-    def __len__(self) -> int:
-        return sum(map(len, self.histories))
-
 
 def train_batched(
     run: RunConfig,
@@ -348,7 +345,7 @@ def _train_group(
                         trial.out, trainer, mine, trial.history, block, trial.digest,
                         elapsed, compile_s, trial.resumes,
                     )  # fmt: skip
-                    partial = _partial_summary(
+                    partial = partial_summary(
                         trainer, mine, trial.history, block, elapsed, compile_s
                     )
                     partial |= {"resumes": trial.resumes, "batch": layout}

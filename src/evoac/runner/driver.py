@@ -205,7 +205,7 @@ def _execute(
                 rundir.save_checkpoint(
                     out, trainer, snapshot, history, block, digest, elapsed, compile_s, resumes
                 )
-                partial = _partial_summary(trainer, snapshot, history, block, elapsed, compile_s)
+                partial = partial_summary(trainer, snapshot, history, block, elapsed, compile_s)
                 rundir.save_progress(out, curves, history, partial | {"resumes": resumes})
             if snapshot is not None:
                 bar.update(trainer, snapshot, history)
@@ -253,7 +253,7 @@ def _execute(
     return summary
 
 
-def _partial_summary(
+def partial_summary(
     trainer: Trainer,
     carries: SeedCarry,
     history: History,
