@@ -216,7 +216,7 @@ def _run_chunks(
                 rundir.save_checkpoint(
                     out, trainer, snapshot, history, block, digest, elapsed, compile_s, resumes
                 )
-                partial = _partial_summary(trainer, snapshot, history, block, elapsed, compile_s)
+                partial = partial_summary(trainer, snapshot, history, block, elapsed, compile_s)
                 rundir.save_progress(out, curves, history, partial | {"resumes": resumes})
             if snapshot is not None:
                 bar.update(trainer, snapshot, history)
@@ -227,7 +227,7 @@ def _run_chunks(
         finished = None
         try:
             while compiled is not None and pending():
-                carries, out_chunk = compiled(carries, jnp.int32(next_block))
+                carries, out_chunk = compiled(carries, jnp.int32(next_block), *trainer.lane_args)
                 next_block += trainer.chunk_blocks
                 if finished is not None:
                     record_chunk(*finished)
@@ -264,7 +264,7 @@ def _run_chunks(
     return summary
 
 
-def _partial_summary(
+def partial_summary(
     trainer: Trainer,
     carries: SeedCarry,
     history: History,
