@@ -75,6 +75,14 @@ def test_two_local_workers_give_the_serial_per_seed_results(serial, tmp_path):
     assert devices == {1}  # a core, so a device, each
 
 
+def test_a_batched_sweep_gives_the_serial_per_seed_results(serial, tmp_path):
+    out = tmp_path / "batched"  # the four learning rates as one program
+    sweep.sweep(SPEC | {"batch": True}, out, echo=lambda _: None)
+    assert per_seed(out) == per_seed(serial)
+    summaries = [json.loads((p / "summary.json").read_text()) for p in (out / "trials").iterdir()]
+    assert all("batch" in summary for summary in summaries)
+
+
 def lock_holder(run_dir: Path) -> int | None:
     """The process that holds `run_dir`'s run lock (an flock: /proc/locks), if any."""
     inode = os.stat(run_dir).st_ino
@@ -197,6 +205,10 @@ def test_grid_values_parse_as_json_else_as_names():
             "--ray-address 127.0.0.1:1 is unreachable",
         ),
         ([], "no algorithm; give algo"),
+        (
+            ["--algo", "a2c", "--grid", "episodes_per_update=1,2", "--batch"],
+            "--batch: --grid episodes_per_update=(1, 2) is not batchable",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_nothing_written(args, message, tmp_path, capsys):

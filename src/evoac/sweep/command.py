@@ -52,6 +52,14 @@ def sweep(
         int | None,
         typer.Option(help="seeds per trial: --seeds 100 --seed-block 50 makes 2 trials [all]"),
     ] = None,
+    batch: Annotated[
+        bool | None,
+        typer.Option(
+            "--batch/--no-batch",
+            help="train trials that differ only in batchable fields (learning rates, gamma, "
+            "noise std, ...) as one program each [no]",
+        ),
+    ] = None,
     rank_by: Annotated[
         str | None,
         typer.Option(
@@ -120,6 +128,7 @@ def sweep(
     spec = sweeps.read_spec(spec_file) if spec_file is not None else {}
     keys = {"sample": sample, "sample_seed": sample_seed, "seed_block": seed_block}
     keys["rank_by"] = rank_by
+    keys["batch"] = batch
     keys |= {SPEC_FLAGS.get(n, n): v for n, v in run.items() if n in given}
     if isinstance(keys.get("seeds"), tuple):
         keys["seeds"] = list(keys["seeds"])

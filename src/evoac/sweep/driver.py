@@ -66,6 +66,7 @@ def sweep(
     spec = check_spec(spec)
     rank_by = check_rank_by(spec.get("rank_by", DEFAULT_RANK_BY))
     trials = expand(spec)
+    plan_groups(trials, spec.get("batch", False))  # a batch that cannot be: refused now
     out = Path(out)
     record = {"format": FORMAT, "spec": spec, "trials": [t.to_record() for t in trials]}
     if (out / SWEEP_FILE).is_file():
@@ -74,14 +75,14 @@ def sweep(
                 f"--out {str(out)!r} holds another sweep; continue it with evoac sweep "
                 f"--resume {out}, or give another --out"
             )
-        return _run(out, trials, rank_by, how, echo)
+        return _run(out, trials, rank_by, how, echo, batch=spec.get("batch", False))
     if out.is_file() or (out.is_dir() and any(out.iterdir())):
         raise EvoacError(f"--out {str(out)!r} exists and holds no sweep; give a new directory")
     ray = connect_ray(ray_address) if executor == "ray" else None
     prepare_out_dir(out)
     prepare_out_dir(out / TRIALS_DIR)
     atomic_write(out / SWEEP_FILE, json.dumps(record, indent=2))
-    return _run(out, trials, rank_by, how, echo, ray)
+    return _run(out, trials, rank_by, how, echo, ray, batch=spec.get("batch", False))
 
 
 def sweep_resume(
@@ -99,7 +100,7 @@ def sweep_resume(
     record = _read_record(sweep_dir, "--resume")
     trials = [Trial.from_record(t) for t in record["trials"]]
     rank_by = record["spec"].get("rank_by", DEFAULT_RANK_BY)
-    return _run(sweep_dir, trials, rank_by, how, echo)
+    return _run(sweep_dir, trials, rank_by, how, echo, batch=record["spec"].get("batch", False))
 
 
 def load_sweep(sweep_dir: str | Path) -> tuple[list[Trial], str]:
@@ -141,8 +142,11 @@ def _run(
     how: _Executor,
     echo: Callable[[str], None],
     ray: Any = None,
+    *,
+    batch: bool = False,
 ) -> dict[str, Path]:
-    """Train the trials without summary.json, then report (unless it is there already)."""
+    """Train the trials without summary.json, then report (unless it is there already);
+    `batch`: the trials of one batch key as one program."""
     pending = [t for t in trials if not (trial_dir(sweep_dir, t) / "summary.json").is_file()]
     names = {"sweep.csv": sweep_dir / "sweep.csv", "best.md": sweep_dir / "best.md"}
     if not pending and all(path.is_file() for path in names.values()):
@@ -161,7 +165,7 @@ def _run(
                 done += 1
                 echo(f"  [{done}/{len(trials)}] {trial.name} ({time.perf_counter() - start:.0f} s)")
 
-        groups = plan_groups(pending)
+        groups = plan_groups(pending, batch)
         if how.kind == "ray":
             run_ray(groups, sweep_dir, ray, how.cpus_per_trial, on_done)
         else:

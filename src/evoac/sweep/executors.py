@@ -35,22 +35,47 @@ def trial_dir(sweep_dir: Path, trial: Trial) -> Path:
 
 
 def run_group(trials: Sequence[Trial], sweep_dir: Path) -> list[str]:
-    """Train `trials` one after the other, each into its run directory under `sweep_dir`
-    (continued from its checkpoint, or left as it is if finished); return their names.
+    """Train `trials` into their run directories under `sweep_dir` (each continued from its
+    checkpoint, or left as it is if finished); return their names.
 
-    The unit of work an executor hands a worker. Trials of one `Trial.batch_key` differ only
-    in their algorithm's fields: a batched program could train such a group at once."""
-    from evoac.runner import train
+    The unit of work an executor hands a worker: one trial, or trials of one
+    `Trial.batch_key` (differing only in batchable fields), trained as one batched program
+    (`evoac.runner.batched`)."""
+    from evoac.runner import train, train_batched
 
+    if len(trials) > 1:
+        run, _ = trials[0].configure()
+        configs = [trial.configure()[1] for trial in trials]
+        outs = [trial_dir(sweep_dir, trial) for trial in trials]
+        train_batched(run, configs, outs, progress=False, resume=True)
+        return [trial.name for trial in trials]
     for trial in trials:
         run, config = trial.configure()
         train(run, config, trial_dir(sweep_dir, trial), progress=False, resume=True)
     return [trial.name for trial in trials]
 
 
-def plan_groups(trials: Sequence[Trial]) -> list[list[Trial]]:
-    """The groups the executors hand out: one trial each, so that every worker has work."""
-    return [[trial] for trial in trials]
+def plan_groups(trials: Sequence[Trial], batch: bool = False) -> list[list[Trial]]:
+    """The groups the executors hand out: one trial each, so that every worker has work; with
+    `batch`, the trials of each `Trial.batch_key` together (one program each), checked to
+    differ only in batchable fields (one-line `EvoacError` naming the first that is not)."""
+    if not batch:
+        return [[trial] for trial in trials]
+    from evoac.config import FieldError
+    from evoac.envs import EvoacError
+    from evoac.runner.batched import varying_fields
+
+    groups: dict[tuple, list[Trial]] = {}
+    for trial in trials:
+        groups.setdefault(trial.batch_key, []).append(trial)
+    for group in groups.values():
+        if len(group) > 1:
+            try:
+                varying_fields(group[0].algo, [trial.configure()[1] for trial in group])
+            except FieldError as err:
+                named = err.named(lambda _cls, field: f"--grid {field}")
+                raise EvoacError(f"--batch: {named} (or drop --batch)") from None
+    return list(groups.values())
 
 
 def worker_devices(workers: int) -> int:

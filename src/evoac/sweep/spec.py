@@ -40,10 +40,11 @@ SPEC_KEYS = (
     "seed",
     "seed_block",
     "rank_by",
+    "batch",
     "study",
 )
 """A spec's own keys; the others are `RunConfig` fields (`RUN_KEYS`)."""
-TOP_LEVEL_ONLY = ("rank_by", "study")
+TOP_LEVEL_ONLY = ("rank_by", "batch", "study")
 DEFAULTS = {"env": ["CartPole-v0"], "preset": ["paper"], "grid": {}, "set": {}, "sample": 0}
 FORMAT = "evoac-sweep/1"
 
@@ -192,6 +193,9 @@ def check_spec(spec: Mapping[str, Any], where: str = "sweep spec") -> dict:
         raise EvoacError(f"{where}: sample={sample} needs ranges to sample from (--range)")
     if checked.get("ranges") and not sample:
         raise EvoacError(f"{where}: ranges are sampled only with sample=N >= 1 (--sample)")
+    if not isinstance(checked.get("batch", False), bool):
+        batch = checked["batch"]
+        raise EvoacError(f"{where}: batch={batch!r} is not allowed; expected true or false")
     block = checked.get("seed_block", 0)
     if not isinstance(block, int) or isinstance(block, bool) or block < 0:
         raise EvoacError(f"{where}: seed_block={block!r} is out of range; expected an int >= 0")
