@@ -25,7 +25,7 @@ from evoac.envs import env_dims
 from evoac.registry import ALGORITHMS, build_config, get_entry
 from evoac.strategies import make_strategy, strategy_names
 
-SMALL = {"population_size": 4, "a2c_episodes": 1}
+SMALL = {"population_size": 4, "a2c_episodes": 1, "ppo_updates": 1}
 """Overrides (where a config has the field) that keep every algorithm's compile small."""
 
 
@@ -68,12 +68,12 @@ def test_every_algorithm_satisfies_the_contract(name, env_id, request):
     host = {key: np.asarray(metrics[key]) for key in required}
     assert all(value.shape == (2, 2) for value in host.values())  # [seed, iteration]
     episodes, steps = host[TRAIN_EPISODES], host[TRAIN_STEPS]
-    if hasattr(algo, "steps_per_iteration"):  # a fixed-length rollout (PPO): finished episodes
-        np.testing.assert_array_equal(steps, algo.steps_per_iteration)
-        assert (8 * episodes <= steps).all()
-    else:
+    fewest, most = algorithm.step_bounds(algo, spec.horizon)
+    assert ((fewest <= steps) & (steps <= most)).all() and (8 * episodes <= steps).all()
+    # Fixed-length rollouts (PPO and its hybrids) count only the episodes that ended in them.
+    if not hasattr(getattr(algo, "learner", algo), "steps_per_iteration"):
         np.testing.assert_array_equal(episodes, algo.episodes_per_iteration)
-        assert (8 * episodes <= steps).all() and (steps <= spec.horizon * episodes).all()
+        assert (steps <= spec.horizon * episodes).all()
     assert (host[TRAIN_RETURN_MEAN] <= host[TRAIN_RETURN_MAX] + 1e-4).all()
     if len(sources) > 1:
         best = np.max([host[source_return_max(source)] for source in sources], axis=0)

@@ -1,11 +1,11 @@
 """The contracts every part of evoac agrees on, and the names of the metrics they report.
 
-An `Algorithm` is what the runner trains: static settings in the object, everything that
-changes in an immutable state pytree, and a pure `step` that runs unchanged for one seed or a
-vmapped batch of them. A `Learner` is a gradient algorithm a hybrid can drive (A2C; PPO would
-be another); a `Strategy` is an ask / tell evolution strategy over flat parameter vectors,
-fitness maximised. A hybrid composes one strategy and one learner (`evoac.hybrids`), so every
-learner that satisfies `Learner` makes its hybrids a registration (`evoac.registry`).
+An `Algorithm` is what the runner trains: static settings in the object, everything that changes
+in an immutable state pytree, and a pure `step` that runs unchanged for one seed or a vmapped
+batch of them. A `Learner` is a gradient algorithm a hybrid can drive (A2C, PPO); a `Strategy`
+is an ask / tell evolution strategy over flat parameter vectors, fitness maximised. A hybrid
+composes one strategy and one learner (`evoac.hybrids`), so every learner that satisfies
+`Learner` makes its hybrids a registration (`evoac.registry`).
 
 The runner reads only the metric keys below (`TRAIN_EPISODES`, ...); anything else an
 algorithm reports (`losses/...`, `es/...`) is for people. These are structural protocols:
@@ -28,8 +28,9 @@ TRAIN_RETURN_MEAN = "train/return_mean"
 TRAIN_RETURN_MAX = "train/return_max"
 """Best return of those episodes: the runner's first hit comes from it."""
 EXPLORE_FINAL_OBS = "explore/final_obs"
-"""A learner's final observation of each of its episodes `[episodes, obs_dim]` (a hybrid's
-behaviour descriptors for novelty)."""
+"""A learner's behaviour descriptors for a hybrid's novelty `[n, obs_dim]`: the final
+observation of each of its episodes (A2C), or of each environment's last finished episode, where
+its running one had got to if none finished (PPO's fixed-length rollouts)."""
 EXPLORE_NOVELTY_MEAN = "explore/novelty_mean"
 """Mean novelty of the iteration's behaviour descriptors (novelty search on)."""
 LOSSES = "losses/"
@@ -58,9 +59,9 @@ class Algorithm(Protocol):
     What an iteration spends is what `TRAIN_EPISODES` and `TRAIN_STEPS` say: steps vary with
     the episodes' lengths, and nothing here promises that episodes do not. An algorithm whose
     iterations spend a constant number of env steps (PPO: `num_envs x num_steps`, however many
-    episodes end in them) may say so with an int `steps_per_iteration`; the runner then plans
-    step budgets (`RunConfig.max_steps`) with it (`runner.plan.step_bounds`), else with one
-    step per episode of `episodes_per_iteration`.
+    episodes end in them) may say so with an int `steps_per_iteration`, one that knows tighter
+    bounds than `step_bounds`'s default with `step_range = (fewest, most)` (a hybrid over PPO);
+    the runner plans step budgets (`RunConfig.max_steps`) with `step_bounds`.
     """
 
     config: Any
@@ -92,6 +93,23 @@ class Algorithm(Protocol):
         ...
 
 
+def step_bounds(algorithm: Any, horizon: int) -> tuple[int, int]:
+    """The fewest and the most env steps one iteration of `algorithm` can spend.
+
+    Its `step_range` where it has one; `(steps_per_iteration,) * 2` where its iterations spend
+    a constant number; otherwise every one of its `episodes_per_iteration` episodes takes 1 to
+    `horizon` steps.
+    """
+    if getattr(algorithm, "step_range", None):
+        fewest, most = algorithm.step_range
+        return int(fewest), int(most)
+    constant = int(getattr(algorithm, "steps_per_iteration", 0) or 0)
+    if constant > 0:
+        return constant, constant
+    episodes = algorithm.episodes_per_iteration
+    return episodes, episodes * horizon
+
+
 def missing_members(obj: Any, protocol: type) -> list[str]:
     """The members `protocol` declares (attributes and methods) that `obj` lacks, for an
     error message where `isinstance(obj, protocol)` is False."""
@@ -106,14 +124,15 @@ def missing_members(obj: Any, protocol: type) -> list[str]:
 
 @runtime_checkable
 class Learner(Algorithm, Protocol):
-    """A gradient learner a hybrid can drive (the A2C learner; PPO would be another).
+    """A gradient learner a hybrid can drive (`evoac.a2c.A2C`, `evoac.ppo.PPO`).
 
     An `Algorithm` of its own whose `step` is one update from `episodes_per_update` fresh
-    episodes of its actor; a hybrid trains a learner for `n` such episodes by scanning `step`
-    `n / episodes_per_update` times. A hybrid moves the actor (`with_actor`: an ES step, a
-    spawned child) and shares observation statistics (`with_obs_stats`) but never touches the
-    rest of the state (critic, optimisers). `name` namespaces the learner's metrics in a
-    hybrid (`a2c/return_mean`) and names its hybrids (`e` + name: `ea2c`).
+    episodes of its actor (PPO: one rollout, its expected count of finished episodes); a hybrid
+    trains a learner for `n` such episodes by scanning `step` `n / episodes_per_update` times. A
+    hybrid moves the actor (`with_actor`: an ES step, a spawned child) and shares observation
+    statistics (`with_obs_stats`) but never touches the rest of the state (critic, optimisers).
+    `name` namespaces the learner's metrics in a hybrid (`a2c/return_mean`) and names its
+    hybrids (`e` + name: `ea2c`).
     """
 
     name: str

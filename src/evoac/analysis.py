@@ -225,9 +225,18 @@ class RunResults:
         return self.summary["algo"]
 
     @property
-    def episodes_axis(self) -> np.ndarray:
-        """Cumulative training episodes at the end of each iteration (the same for every seed)."""
-        return self.iterations * self.summary["episodes_per_iteration"]
+    def episodes_axis(self) -> np.ndarray | None:
+        """Cumulative training episodes at the end of each iteration, where every seed's
+        iterations spent `episodes_per_iteration` each (one axis for all seeds); None where
+        they varied (PPO's fixed-length rollouts end as many episodes as they happen to):
+        then each seed's own count is its `train_episodes` curve."""
+        shared = self.iterations * self.summary["episodes_per_iteration"]
+        counted = self.curves.get("train_episodes")
+        if counted is None:
+            return shared
+        present = ~np.isnan(counted)
+        constant = np.array_equal(counted[present], np.broadcast_to(shared, counted.shape)[present])
+        return shared if constant else None
 
 
 def load_run(run_dir: str | Path) -> RunResults:

@@ -158,14 +158,17 @@ def configure(
     """`(RunConfig, algorithm config)` of `algo` from `RunConfig` fields and the algorithm's
     field overrides (strings are parsed, as `--set` gives them), both validated.
 
-    `max_episodes` None (or missing) is the algorithm's default budget, or none with a step
-    budget (`max_steps`), as in `evoac train`."""
+    `max_episodes` None (or missing) is the algorithm's default budget (its
+    `default_max_steps` where it has one), or none with a step budget (`max_steps`), as in
+    `evoac train`."""
     entry = get_entry(algo)
     settings = dict(run_settings)
     if isinstance(settings.get("num_seeds"), list | tuple):  # seed ids; RunConfig counts them
         settings["seed_ids"] = tuple(settings.pop("num_seeds"))
     if settings.get("max_episodes") is None:  # a step budget alone is not cut by a default one
         settings["max_episodes"] = 0 if settings.get("max_steps") else entry.default_max_episodes
+        if not settings.get("max_steps") and not settings["max_episodes"]:
+            settings["max_steps"] = entry.default_max_steps
     env_id = settings.get("env_id", RunConfig.env_id)
     settings["preset"] = resolve_preset(algo, settings.get("preset", RunConfig.preset), env_id)
     algo_config = build_config(algo, settings["preset"], dict(overrides or {}))

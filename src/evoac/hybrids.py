@@ -3,8 +3,8 @@
 Both are compositions of an `evoac.algorithm.Strategy` and any `evoac.algorithm.Learner`: they
 call their methods and re-implement nothing of either. The registry builds them with
 `Composition(hybrid, learner class)`; `vanilla-ea2c` and `ea2c` are the two over the A2C
-learner (`VanillaEA2C`, `EvolutionaryA2C`), and a PPO learner would make E-PPO one more
-registration with a config class that joins the two settings.
+learner (`VanillaEA2C`, `EvolutionaryA2C`), `vanilla-eppo` and `eppo` the two over PPO, each a
+config class that joins the two settings.
 
 `VanillaHybrid` (3.1, Fig. 8) alternates, every iteration, one ES generation around the current
 actor and one learner update from the ES result; the next generation spawns from the updated
@@ -39,11 +39,13 @@ from evoac.algorithm import (
     Learner,
     Strategy,
     source_return_max,
+    step_bounds,
 )
 from evoac.config import FieldError, option
 from evoac.envs import episode_returns
 from evoac.es import ES, ESConfig, ESSettings, selection_option
 from evoac.exploration import EpisodeSummary, NoveltySearch, NoveltySettings
+from evoac.ppo import PPOConfig
 from evoac.strategies import PopulationSettings, population_strategy
 
 
@@ -51,6 +53,16 @@ def project(config: Any, config_cls: type, **values: Any) -> Any:
     """The `config_cls` config made of the fields of `config` that `config_cls` declares."""
     names = [f.name for f in dataclasses.fields(config_cls) if f.name not in values]
     return config_cls(**{name: getattr(config, name) for name in names}, **values)
+
+
+def pooled_return_mean(means: jax.Array, counts: jax.Array) -> jax.Array:
+    """The mean return of the episodes of several updates `[..., update]`: their
+    `train/return_mean`s weighted by their `train/episodes`. Where none finished (PPO's
+    fixed-length rollouts can end none), the last update's own `train/return_mean`, which
+    such a learner fills with its most recently finished returns."""
+    total = counts.sum(-1)
+    pooled = (means * counts).sum(-1) / jnp.maximum(total, 1)
+    return jnp.where(total > 0, pooled, means[..., -1])
 
 
 def _broadcast(tree: Any, size: int) -> Any:
@@ -120,11 +132,33 @@ class VanillaSettings(ESSettings):
         "actor Adam state after the ES moves the actor: keep its moments or reset them",
         choices=("keep", "reset"),
     )
+    es_fields: ClassVar[dict[str, str]] = {}
+    """ES config fields this config names otherwise (ES field -> its own), where the
+    learner's settings hold a field of the ES's name (PPO's `learning_rate`)."""
 
 
 @dataclass(frozen=True)
 class VanillaEA2CConfig(VanillaSettings, A2CConfig):
     """The A2C settings, the ES settings, and how the two are chained."""
+
+
+def _learners_field(config_cls: type, name: str) -> Any:
+    """A copy of the field `name` of a learner's config, for a hybrid's config whose other
+    base declares a field of that name too (the learner's default wins)."""
+    learned = config_cls.__dataclass_fields__[name]
+    return dataclasses.field(default=learned.default, metadata=learned.metadata)
+
+
+@dataclass(frozen=True)
+class VanillaEPPOConfig(VanillaSettings, PPOConfig):
+    """The PPO settings (actor and critic CleanRL's), the ES settings, and how the two are
+    chained; the ES's step size is `es_learning_rate`, PPO's Adam's `learning_rate`."""
+
+    es_fields: ClassVar[dict[str, str]] = {"learning_rate": "es_learning_rate"}
+    actor_hidden: tuple[int, ...] = _learners_field(PPOConfig, "actor_hidden")
+    activation: str = _learners_field(PPOConfig, "activation")
+    learning_rate: float = _learners_field(PPOConfig, "learning_rate")
+    es_learning_rate: float = _learners_field(ESConfig, "learning_rate")
 
 
 class VanillaEA2CState(struct.PyTreeNode):
@@ -161,7 +195,8 @@ class VanillaHybrid(Hybrid):
 
     def build(self, strategy: Strategy | None) -> None:
         config, learner = self.config, self.learner
-        es_config = project(config, ESConfig, selection=config.es_update)
+        renamed = {name: getattr(config, own) for name, own in config.es_fields.items()}
+        es_config = project(config, ESConfig, selection=config.es_update, **renamed)
         args = (self.env, self.env_params, self.horizon)
         self.es = ES(es_config, *args, actor=learner.actor, strategy=strategy)
         self.strategy = self.es.strategy
@@ -170,6 +205,8 @@ class VanillaHybrid(Hybrid):
         )
         self.parallel_episodes = max(self.es.parallel_episodes, learner.parallel_episodes)
         self.episode_sources = (*self.es.episode_sources, *learner.episode_sources)
+        es_steps, learner_steps = (step_bounds(a, self.horizon) for a in (self.es, learner))
+        self.step_range = (es_steps[0] + learner_steps[0], es_steps[1] + learner_steps[1])
 
     def init(self, key: jax.Array) -> VanillaEA2CState:
         learner_key, strategy_key = jax.random.split(key)
@@ -245,7 +282,8 @@ class EvolutionarySettings(PopulationSettings, NoveltySettings):
     """The population of learners around the learner's settings, and how members are chosen.
 
     A config class of a learner joins these and the learner's settings and declares the field
-    `member_episodes_field` names: every member's training episodes per generation.
+    `member_episodes_field` names: every member's training episodes per generation (or,
+    overriding `member_updates`, its learner updates: PPO's rollouts).
     """
 
     member_episodes_field: ClassVar[str]
@@ -267,6 +305,15 @@ class EvolutionarySettings(PopulationSettings, NoveltySettings):
     def member_episodes(self) -> int:
         return getattr(self, self.member_episodes_field)
 
+    def member_updates(self, episodes_per_update: int) -> int:
+        """Learner updates of every member per generation: its episodes in whole updates."""
+        if self.member_episodes % episodes_per_update:
+            raise FieldError(
+                type(self), self.member_episodes_field, self.member_episodes,
+                f"is not a multiple of the learner's {episodes_per_update} episodes per update",
+            )  # fmt: skip
+        return self.member_episodes // episodes_per_update
+
 
 @dataclass(frozen=True)
 class EA2CConfig(EvolutionarySettings, A2CConfig):
@@ -276,6 +323,19 @@ class EA2CConfig(EvolutionarySettings, A2CConfig):
     a2c_episodes: int = option(
         5, "A2C training episodes of every member per generation (paper: 5)", low=1
     )
+
+
+@dataclass(frozen=True)
+class EPPOConfig(EvolutionarySettings, PPOConfig):
+    """The PPO settings of every member, and the population around them; a member trains for
+    whole PPO iterations (rollouts), `ppo_updates` of them a generation."""
+
+    ppo_updates: int = option(
+        1, "PPO iterations (rollout + update epochs) of every member per generation", low=1
+    )
+
+    def member_updates(self, episodes_per_update: int) -> int:
+        return self.ppo_updates
 
 
 class EA2CState(struct.PyTreeNode):
@@ -289,9 +349,10 @@ class EA2CState(struct.PyTreeNode):
 class EvolutionaryHybrid(Hybrid):
     """A population of learners; the best becomes the parent of the next population.
 
-    Every generation, the learner trains every member (vmapped) for `member_episodes`
-    episodes (E-A2C: `a2c_episodes`), i.e. `member_episodes / episodes_per_update` updates
-    (scanned). A member's fitness (`selection_metric`, the paper says only "based on the
+    Every generation, the learner trains every member (vmapped) for `member_updates` updates
+    (scanned): E-A2C's `a2c_episodes / episodes_per_update`, E-PPO's `ppo_updates` rollouts.
+    Members copy the parent's whole learner state, so PPO's running environments go on from
+    the parent's. A member's fitness (`selection_metric`, the paper says only "based on the
     rewards obtained") is the mean return of its training episodes (`mean`, default), of its
     last update's episodes (`last`), or of `selection_episodes` extra episodes after training
     (`extra`; they decide the update, so they are charged as training episodes). The fittest
@@ -332,13 +393,7 @@ class EvolutionaryHybrid(Hybrid):
     def build(self, strategy: Strategy | None) -> None:
         config, learner = self.config, self.learner
         self.name = f"e{learner.name}"  # the namespace of its metrics: ea2c/fitness_best
-        per_update = learner.episodes_per_update
-        if config.member_episodes % per_update:
-            raise FieldError(
-                type(config), config.member_episodes_field, config.member_episodes,
-                f"is not a multiple of the learner's {per_update} episodes per update",
-            )  # fmt: skip
-        self.updates_per_member = config.member_episodes // per_update
+        self.updates_per_member = config.member_updates(learner.episodes_per_update)
         template = networks.param_template(self.actor, learner.obs_dim)
         flat, self.unravel = ravel_pytree(exploration.trainable(template))
         self.novelty = NoveltySearch.from_settings(config)
@@ -348,8 +403,15 @@ class EvolutionaryHybrid(Hybrid):
         self.selection_episodes = (
             config.selection_episodes if config.selection_metric == "extra" else 0
         )
-        self.episodes_per_iteration = config.population_size * (
-            config.member_episodes + self.selection_episodes
+        size, updates = config.population_size, self.updates_per_member
+        self.episodes_per_iteration = size * (
+            updates * learner.episodes_per_update + self.selection_episodes
+        )
+        fewest, most = step_bounds(learner, self.horizon)
+        selection_steps = size * self.selection_episodes
+        self.step_range = (
+            size * updates * fewest + selection_steps,
+            size * updates * most + selection_steps * self.horizon,
         )
         # Every member's training episodes run side by side.
         self.parallel_episodes = config.population_size * learner.parallel_episodes
@@ -425,7 +487,7 @@ class EvolutionaryHybrid(Hybrid):
             return selection.mean(-1)
         if metric == "last":
             return train_metrics[TRAIN_RETURN_MEAN][:, -1]
-        return train_metrics[TRAIN_RETURN_MEAN].mean(-1)
+        return pooled_return_mean(train_metrics[TRAIN_RETURN_MEAN], train_metrics[TRAIN_EPISODES])
 
     def train_population(
         self, members: Any, key: jax.Array
@@ -442,9 +504,13 @@ class EvolutionaryHybrid(Hybrid):
         trained, train_metrics = jax.vmap(self.train_member)(
             members, jax.random.split(train_key, size)
         )
-        episodes = train_metrics[TRAIN_EPISODES].sum()
-        steps = train_metrics[TRAIN_STEPS].sum()
-        return_sum = (train_metrics[TRAIN_RETURN_MEAN] * train_metrics[TRAIN_EPISODES]).sum()
+        counts = train_metrics[TRAIN_EPISODES]
+        episodes, steps = counts.sum(), train_metrics[TRAIN_STEPS].sum()
+        # Members that finished no episode leave no NaN: the learner's fallback (all members
+        # inherit the parent's last returns, so which member's is the same).
+        return_mean = pooled_return_mean(
+            train_metrics[TRAIN_RETURN_MEAN].reshape(-1), counts.reshape(-1)
+        )
         return_max = train_metrics[TRAIN_RETURN_MAX].max()
         source_max = {source_return_max("member_training"): return_max}
         selection, descriptors = None, None
@@ -459,9 +525,9 @@ class EvolutionaryHybrid(Hybrid):
             actors = jax.vmap(self.learner.actor_params)(trained)
             extra = jax.vmap(self.selection_returns)(actors, select_keys)
             selection = extra.returns
+            return_mean = (return_mean * episodes + selection.sum()) / (episodes + selection.size)
             episodes += selection.size
             steps += extra.lengths.sum()
-            return_sum += selection.sum()
             return_max = jnp.maximum(return_max, selection.max())
             source_max[source_return_max("selection_episode")] = selection.max()
             if self.novelty.enabled:
@@ -471,7 +537,7 @@ class EvolutionaryHybrid(Hybrid):
         fitness = self.fitness(train_metrics, selection)
         metrics = {k: v.mean() for k, v in train_metrics.items() if k.startswith(LOSSES)}
         metrics |= {
-            TRAIN_RETURN_MEAN: return_sum / episodes,
+            TRAIN_RETURN_MEAN: return_mean,
             TRAIN_RETURN_MAX: return_max,
             TRAIN_EPISODES: episodes,
             TRAIN_STEPS: steps,

@@ -138,25 +138,27 @@ def seeds_text(counts: np.ndarray) -> str:
 def _on_x(run: RunResults, matrix: np.ndarray, x: str) -> tuple[np.ndarray, np.ndarray]:
     """`matrix` [seeds, iterations] against `x`, at most `MAX_POINTS` columns.
 
-    Episodes and iterations are one axis shared by all seeds; steps are each seed's own
-    cumulative `train_steps`, so every seed is interpolated onto a common grid, NaN outside the
-    steps that seed covered (before its first iteration, after it stopped).
+    Iterations, and episodes where every iteration spends the same number, are one axis
+    shared by all seeds; steps (and varying episodes) are each seed's own cumulative
+    `train_steps` (`train_episodes`), so every seed is interpolated onto a common grid, NaN
+    outside what that seed covered (before its first iteration, after it stopped).
     """
-    if x in ("episodes", "iterations"):
-        xs = run.episodes_axis if x == "episodes" else run.iterations
+    shared = run.iterations if x == "iterations" else run.episodes_axis
+    if x in ("episodes", "iterations") and shared is not None:
+        xs = shared
         kept = ~np.all(np.isnan(matrix), axis=0)  # e.g. evaluation only every k iterations
         xs, matrix = xs[kept], matrix[:, kept]
         idx = np.unique(np.linspace(0, xs.size - 1, min(xs.size, MAX_POINTS)).round().astype(int))
         return xs[idx], matrix[:, idx]
-    if x != "steps":
+    if x not in ("episodes", "steps"):
         raise ValueError(f"x must be one of {', '.join(X_LABELS)}, not {x!r}")
-    steps = run.curves["train_steps"]
-    grid = np.linspace(np.nanmin(steps), np.nanmax(steps), MAX_POINTS)
+    cumulative = run.curves[f"train_{x}"]
+    grid = np.linspace(np.nanmin(cumulative), np.nanmax(cumulative), MAX_POINTS)
     out = np.full((matrix.shape[0], grid.size), np.nan)
-    for i, (seed_steps, values) in enumerate(zip(steps, matrix, strict=True)):
-        ok = ~np.isnan(seed_steps) & ~np.isnan(values)
+    for i, (seed_xs, values) in enumerate(zip(cumulative, matrix, strict=True)):
+        ok = ~np.isnan(seed_xs) & ~np.isnan(values)
         if ok.any():
-            out[i] = np.interp(grid, seed_steps[ok], values[ok], left=np.nan, right=np.nan)
+            out[i] = np.interp(grid, seed_xs[ok], values[ok], left=np.nan, right=np.nan)
     return grid, out
 
 

@@ -19,10 +19,12 @@ the episodes that finished within the rollout; one still running at its end is c
 iteration it finishes in. `train/return_mean` and `train/return_max` are over the episodes
 finished this iteration; where none finished they repeat each environment's most recently
 finished episode (a first hit is never claimed that an earlier iteration did not report), and
-before any episode finished they are `NO_RETURN`, the lowest float32 (finite: the runner reads
-a non-finite metric as divergence). `episodes_per_iteration` is only the expected count once
-episodes last the horizon, `max(1, num_envs * num_steps // horizon)`: what the runner sizes
-budgets with until it has step budgets.
+before any episode finished they are `NO_RETURN`, the lowest float32 (finite: the runner reads a
+non-finite metric as divergence). `explore/final_obs` (a hybrid's novelty descriptors) holds one
+observation per environment: where its last episode finished in the rollout ended, else where
+its running episode had got to by the rollout's end. `episodes_per_iteration` is only the
+expected count once episodes last the horizon, `max(1, num_envs * num_steps // horizon)`: what
+the runner sizes budgets with until it has step budgets.
 
 Actions go through `self.distribution` only (`sample`, `log_prob_and_entropy`,
 `log_prob_and_entropy_fn`), so any distribution with that interface works unchanged.
@@ -40,6 +42,7 @@ from flax import struct
 
 from evoac import distributions, exploration, networks
 from evoac.algorithm import (
+    EXPLORE_FINAL_OBS,
     LOSSES,
     TRAIN_EPISODES,
     TRAIN_RETURN_MAX,
@@ -315,11 +318,14 @@ class PPO:
         some_ever, mean_last, max_last = over(finished_any, last_return)
         fallback_mean = jnp.where(some_ever, mean_last, NO_RETURN)
         fallback_max = jnp.where(some_ever, max_last, NO_RETURN)
+        descriptor_step = jnp.where(finished, last_end, ended.shape[0] - 1)
+        final_obs = jnp.take_along_axis(batch.next_obs, descriptor_step[None, :, None], axis=0)[0]
         metrics = {
             TRAIN_EPISODES: count.astype(jnp.int32),
             TRAIN_STEPS: jnp.int32(self.steps_per_iteration),
             TRAIN_RETURN_MEAN: jnp.where(some_now, mean_now, fallback_mean),
             TRAIN_RETURN_MAX: jnp.where(some_now, max_now, fallback_max),
+            EXPLORE_FINAL_OBS: final_obs,
         }
         return state, metrics
 

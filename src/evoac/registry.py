@@ -17,8 +17,10 @@ from evoac.es import ES, ESConfig
 from evoac.hybrids import (
     Composition,
     EA2CConfig,
+    EPPOConfig,
     EvolutionaryHybrid,
     VanillaEA2CConfig,
+    VanillaEPPOConfig,
     VanillaHybrid,
 )
 from evoac.ppo import PPO, PPOConfig
@@ -35,6 +37,9 @@ class AlgorithmEntry:
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)
     """Named field overrides; `paper` holds the paper's settings."""
     default_max_episodes: int = 1000
+    default_max_steps: int = 0
+    """A default budget in env steps instead (0: none): for algorithms whose iterations run
+    fixed-length rollouts, where episodes per iteration vary; then no default episode budget."""
     preset_descriptions: dict[str, str] = field(default_factory=dict)
     generational: bool = False
     """One iteration is one ES generation: curves.csv gets a `generation` column."""
@@ -235,6 +240,93 @@ register(
             "start states",
         },
         default_max_episodes=5000,
+        generational=True,
+    )
+)
+
+
+# E-PPO: the learner's settings are ppo's on each env (CleanRL's, or Pendulum's tuned ones), the
+# population a small one, as every member costs a PPO rollout of 512 steps per update.
+_EPPO_POPULATION = {"population_size": 8, "noise_std": 0.05, "ppo_updates": 2}
+_EPPO_POPULATION_TEXT = "8 PPO learners x 2 rollouts, best by mean return, noise std 0.05 on actors"
+# MountainCarContinuous-v0 (scripts/sweeps/eppo-mountaincar.md): the A2C hybrids' exploration
+# (obs_norm, novelty of the final observation, greedy selection episodes on common start states)
+# over PPO; parameter noise finds the flag, PPO's sampled actions alone seldom do.
+_EPPO_MOUNTAINCAR = {
+    "actor_hidden": (16,),
+    "activation": "tanh",
+    "obs_norm": True,
+    "novelty_weight": 0.1,
+    "population_size": 8,
+    "noise_std": 0.1,
+    "ppo_updates": 1,
+    "selection_metric": "extra",
+    "selection_episodes": 1,
+    "selection_common": True,
+}
+_EPPO_MOUNTAINCAR_TEXT = (
+    "sparse rewards: obs_norm, novelty 0.1 (final obs), tanh 16 actor; 8 PPO learners x 1 "
+    "rollout, best by 1 greedy episode on common start states, noise std 0.1"
+)
+_VANILLA_EPPO_MOUNTAINCAR = {
+    **{k: v for k, v in _EXPLORE_ES.items() if k != "learning_rate"},
+    "es_learning_rate": _EXPLORE_ES["learning_rate"],
+    "es_update": "weighted",
+}
+_EPPO_ENV_PRESETS = {
+    "Pendulum-v1": "pendulum",
+    "MountainCarContinuous-v0": "mountaincar",
+    "*": "cleanrl",
+}
+_EPPO_BUDGET = 500_000
+"""Env steps per seed, the default budget of both (CleanRL's 500k of PPO on CartPole-v1)."""
+
+register(
+    AlgorithmEntry(
+        name="vanilla-eppo",
+        candidate_action_field="greedy_actions",
+        description="vanilla E-PPO: one ES update, then one PPO rollout and update, each iteration",
+        config_cls=VanillaEPPOConfig,
+        build=Composition(VanillaHybrid, PPO),
+        presets={
+            "cleanrl": {"population_size": 10},
+            "pendulum": {**_PENDULUM_PPO, "population_size": 10},
+            "mountaincar": _VANILLA_EPPO_MOUNTAINCAR,
+        },
+        preset_descriptions={
+            "cleanrl": "ES population 10, std 0.1, lr 0.001 (weighted), then PPO's cleanrl "
+            "rollout and epochs; the default but on Pendulum-v1 and MountainCarContinuous-v0",
+            "pendulum": f"ES population 10, then PPO {_PENDULUM_PPO_TEXT}; the default there",
+            "mountaincar": f"sparse rewards: ES {_EXPLORE_ES_TEXT}, then PPO (cleanrl); the "
+            "default on MountainCarContinuous-v0",
+        },
+        env_presets=_EPPO_ENV_PRESETS,
+        default_max_episodes=0,
+        default_max_steps=_EPPO_BUDGET,
+        generational=True,
+    )
+)
+register(
+    AlgorithmEntry(
+        name="eppo",
+        candidate_action_field="selection_greedy",
+        description="evolutionary PPO: a population of PPO learners, best one spawns",
+        config_cls=EPPOConfig,
+        build=Composition(EvolutionaryHybrid, PPO),
+        presets={
+            "cleanrl": _EPPO_POPULATION,
+            "pendulum": {**_PENDULUM_PPO, **_EPPO_POPULATION},
+            "mountaincar": _EPPO_MOUNTAINCAR,
+        },
+        preset_descriptions={
+            "cleanrl": f"{_EPPO_POPULATION_TEXT}; PPO cleanrl; the default but on Pendulum-v1 "
+            "and MountainCarContinuous-v0",
+            "pendulum": f"{_EPPO_POPULATION_TEXT}; PPO {_PENDULUM_PPO_TEXT}; the default there",
+            "mountaincar": f"{_EPPO_MOUNTAINCAR_TEXT}; the default on MountainCarContinuous-v0",
+        },
+        env_presets=_EPPO_ENV_PRESETS,
+        default_max_episodes=0,
+        default_max_steps=_EPPO_BUDGET,
         generational=True,
     )
 )

@@ -16,6 +16,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from evoac.algorithm import step_bounds
 from evoac.config import FieldError, option
 from evoac.envs import EnvSpec
 
@@ -202,20 +203,6 @@ def check_seeds(run: RunConfig) -> None:
             f"with {{num_seeds}}={run.num_seeds} gives seeds up to {last_seed}, past "
             f"{MAX_SEED}; lower one",
         )
-
-
-def step_bounds(algorithm: Any, horizon: int) -> tuple[int, int]:
-    """The fewest and the most env steps one iteration of `algorithm` can spend.
-
-    An algorithm whose iterations spend a constant number of steps (PPO: `num_envs x
-    num_steps`, however many episodes end in them) says so with `steps_per_iteration`;
-    otherwise every one of its `episodes_per_iteration` episodes takes 1 to `horizon` steps.
-    """
-    constant = int(getattr(algorithm, "steps_per_iteration", 0) or 0)
-    if constant > 0:
-        return constant, constant
-    episodes = algorithm.episodes_per_iteration
-    return episodes, episodes * horizon
 
 
 @dataclass(frozen=True)
