@@ -152,3 +152,15 @@ def test_probability_of_improvement_with_budget_matches_a_double_loop():
     assert analysis.probability_of_improvement([70], [None])["p_improvement"] == 1.0
     assert analysis.probability_of_improvement([70], [None], budget=60)["p_improvement"] == 0.5
     assert analysis.censor([10, None, 61, 60], 60) == [10.0, None, None, 60.0]
+
+
+def test_rate_difference_is_newcombes_interval():
+    from evoac.analysis import rate_difference
+
+    # Newcombe (1998), Statistics in Medicine 17, table II, example (a): 56/70 - 48/80.
+    result = rate_difference([True] * 56 + [False] * 14, [True] * 48 + [False] * 32)
+    assert result["difference"] == pytest.approx(0.2)
+    np.testing.assert_allclose(result["ci95"], [0.0524, 0.3339], atol=5e-4)
+    every, none = rate_difference([True] * 20, [False] * 20), rate_difference([], [True])
+    assert every["difference"] == 1.0 and 0.7 < every["ci95"][0] < 1.0 == every["ci95"][1]
+    assert none == {"difference": None, "ci95": [None, None]}

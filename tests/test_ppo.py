@@ -344,3 +344,18 @@ def test_ppo_learns_pendulum_v1_over_16_seeds():
     final = np.array([seed["final_eval_return"] for seed in summary["per_seed"]])
     # A random policy scores about -1200; the preset reaches about -180 by 100k steps.
     assert np.median(final) > -400 and final.min() > -900, final
+
+
+def test_final_obs_is_each_envs_last_finished_episode_else_where_its_episode_got_to():
+    algo = make_ppo(num_envs=3, num_steps=40)  # some envs finish an episode in 40 steps
+    state = algo.init(jax.random.PRNGKey(0))
+    state, batch = jax.jit(algo.rollout)(state, jax.random.PRNGKey(1))
+    _, metrics = jax.jit(algo.episode_metrics)(state, batch)
+    ended = np.asarray(batch.terminated | batch.truncated)
+    next_obs = np.asarray(batch.next_obs)
+    expected = []
+    for env in range(3):
+        steps = np.flatnonzero(ended[:, env])
+        expected.append(next_obs[steps[-1] if steps.size else -1, env])
+    np.testing.assert_array_equal(np.asarray(metrics[algorithm.EXPLORE_FINAL_OBS]), expected)
+    assert ended.any(0).any() and not ended.any(0).all()  # both cases met

@@ -118,6 +118,21 @@ def probability_of_improvement(
     return {"p_improvement": estimate, "ci95": ci, "p_value": p_value}
 
 
+def rate_difference(a: Sequence[bool], b: Sequence[bool], confidence: float = 0.95) -> dict:
+    """`{difference, ci95}`: rate(a) - rate(b) of two sets of seeds' outcomes, with Newcombe's
+    hybrid score interval (from the two Wilson intervals, scipy), which stays inside [-1, 1]
+    and keeps its width where a rate is 0 or 1 (a bootstrap's would collapse there)."""
+    if not len(a) or not len(b):
+        return {"difference": None, "ci95": [None, None]}
+    k_a, n_a, k_b, n_b = int(np.sum(a)), len(a), int(np.sum(b)), len(b)
+    p_a, p_b = k_a / n_a, k_b / n_b
+    ci_a = stats.binomtest(k_a, n_a).proportion_ci(confidence, method="wilson")
+    ci_b = stats.binomtest(k_b, n_b).proportion_ci(confidence, method="wilson")
+    below = np.sqrt((p_a - ci_a.low) ** 2 + (ci_b.high - p_b) ** 2)
+    above = np.sqrt((ci_a.high - p_a) ** 2 + (p_b - ci_b.low) ** 2)
+    return {"difference": p_a - p_b, "ci95": [float(p_a - p_b - below), float(p_a - p_b + above)]}
+
+
 @dataclass(frozen=True, eq=False)
 class KMCurve:
     """Kaplan-Meier survival P(T > t): `survival[i]` holds on [t[i], t[i+1]), t[0] = 0."""

@@ -345,7 +345,9 @@ def _print_summary(summary: dict, out: Path) -> None:
 
 def reproduce(
     env: Annotated[str, typer.Option("--env", help="environment id")] = "CartPole-v0",
-    seeds: Annotated[int, typer.Option(help="seeds per algorithm")] = 100,
+    seeds: Annotated[
+        int | None, typer.Option(help="seeds per algorithm [100; a suite's own]")
+    ] = None,
     out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/reproduce"),
     preset: Annotated[
         str | None,
@@ -378,29 +380,34 @@ def reproduce(
         bool, typer.Option(help="retrain runs already in --out (default: reuse or resume them)")
     ] = False,
     quiet: Annotated[bool, typer.Option(help="no progress bars")] = False,
+    suite: Annotated[
+        str | None, typer.Option(help="a suite instead (eppo): its algorithms, envs and budgets")
+    ] = None,
+    envs: Annotated[str | None, typer.Option(help="--suite: only these envs, a,b,...")] = None,
+    max_steps: Annotated[int | None, typer.Option(help="--suite: env steps per seed")] = None,
 ) -> None:
-    """Train the paper's five systems and write tables, comparisons, the verdict and figures."""
+    """Train the paper's five systems (or a --suite); write tables, comparisons and figures."""
     from evoac.envs import EvoacError
     from evoac.reproduce import reproduce as run_reproduce
 
-    if seeds < 1:
-        raise EvoacError(f"--seeds={seeds} is out of range; expected >= 1")
-    if max_episodes is not None and max_episodes < 1:
-        raise EvoacError(f"--max-episodes={max_episodes} is out of range; expected >= 1")
+    bounded = {"--seeds": seeds, "--max-episodes": max_episodes, "--max-steps": max_steps}
+    for flag, value in bounded.items():
+        if value is not None and value < 1:
+            raise EvoacError(f"{flag}={value} is out of range; expected >= 1")
+    if suite is not None:
+        from evoac.suites import run_suite
+
+        paths = run_suite(suite, out, envs, seeds, max_steps, not quiet, overwrite)
+        print((out / "suite.md").read_text() + f"figures and tables: {out} ({len(paths)} files)")
+        return
+    if envs is not None or max_steps is not None:
+        raise EvoacError("--envs and --max-steps go with --suite; without one, use --env")
     names = [a.strip() for a in algos.split(",") if a.strip()]
     chosen = [v.strip() for v in variants.split(",") if v.strip()]
     paths = run_reproduce(
-        env,
-        seeds,
-        out,
-        preset,
-        names,
-        max_episodes,
-        early_stop=early_stop,
-        progress=not quiet,
-        overwrite=overwrite,
-        variants=chosen,
-    )
+        env, seeds or 100, out, preset, names, max_episodes, early_stop=early_stop,
+        progress=not quiet, overwrite=overwrite, variants=chosen,
+    )  # fmt: skip
     print((out / "table.md").read_text())
     print(f"figures and tables: {out} ({len(paths)} files)")
 

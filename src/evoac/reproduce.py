@@ -395,7 +395,7 @@ def reproduce(
     background thread (`evoac.runner.compile_ahead`; its summary's `compiled_ahead_s`).
     """
     from evoac.registry import build_config
-    from evoac.runner import RunConfig, compile_ahead, make_progress, train
+    from evoac.runner import RunConfig
 
     get_env_spec(env_id)
     for variant in variants:
@@ -435,15 +435,36 @@ def reproduce(
                 )
                 config = build_config(entry.name, name, overrides)
                 jobs.append((run, config, out / "runs" / f"{entry.name}-{name}-{variant}"))
+    stats = f"preset {preset}, budget {budget:,} episodes"
+    train_jobs(jobs, out, f"reproduce {env_id}", stats, progress=progress, overwrite=overwrite)
+    run_dirs = [run_dir for _, _, run_dir in jobs]
+    paths = report(run_dirs, out)
+    _write_manifest(out, env_id, preset, num_seeds, run_dirs)
+    return paths
+
+
+def train_jobs(
+    jobs: Sequence[tuple[Any, Any, Path]],
+    out: Path,
+    title: str,
+    stats: str,
+    *,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> None:
+    """Train `jobs` (RunConfig, algorithm config, run directory) one after the other into
+    `out`, reusing or resuming runs already there (`overwrite`: retraining them), each next
+    program compiling while the run before it trains."""
+    from evoac.runner import compile_ahead, make_progress, train
+
     if not overwrite:
-        _check_reusable(out, jobs)
+        _check_reusable(out, list(jobs))
     out = prepare_out_dir(out)
     prepare_out_dir(out / "runs")
     bar = make_progress() if progress else None
     if bar is not None:
         bar.start()
-        stats = f"preset {preset}, budget {budget:,} episodes"
-        overall = bar.add_task(f"reproduce {env_id}", total=len(jobs), stats=stats)
+        overall = bar.add_task(title, total=len(jobs), stats=stats)
     try:
         ahead = None
         for i, (run, config, run_dir) in enumerate(jobs):
@@ -469,10 +490,6 @@ def reproduce(
     finally:
         if bar is not None:
             bar.stop()
-    run_dirs = [run_dir for _, _, run_dir in jobs]
-    paths = report(run_dirs, out)
-    _write_manifest(out, env_id, preset, num_seeds, run_dirs)
-    return paths
 
 
 def _check_reusable(out: Path, jobs: list[tuple[Any, Any, Path]]) -> None:
@@ -489,7 +506,11 @@ def _check_reusable(out: Path, jobs: list[tuple[Any, Any, Path]]) -> None:
         seeds = json.loads(manifest.read_text())["seeds"] if finished else there.run.num_seeds
         changes = [
             f"{label} {getattr(there.run, name)} there, {getattr(run, name)} here"
-            for name, label in (("num_seeds", "--seeds"), ("max_episodes", "--max-episodes"))
+            for name, label in (
+                ("num_seeds", "--seeds"),
+                ("max_episodes", "--max-episodes"),
+                ("max_steps", "--max-steps"),
+            )
             if getattr(there.run, name) != getattr(run, name)
         ] or ["other settings"]
         raise EvoacError(
