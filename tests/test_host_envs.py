@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from gymnasium.envs.classic_control import CartPoleEnv
 
+from evoac.algorithm import step_bounds
 from evoac.cli import main
 from evoac.envs import EvoacError, episode_returns, get_env_spec, make_env
 from evoac.envs.host import HostEnvError
@@ -38,7 +39,7 @@ GYM_ID = "evoac-test/CountedCartPole-v0"
 ENV_ID = f"gymnasium/{GYM_ID}"
 gymnasium.register(GYM_ID, entry_point=CountedCartPole, max_episode_steps=60, reward_threshold=55.0)
 
-SMALL = {"population_size": 4, "a2c_episodes": 1, "num_envs": 2, "num_steps": 30}
+SMALL = {"population_size": 4, "a2c_episodes": 1, "ppo_updates": 1, "num_envs": 2, "num_steps": 30}
 """Overrides (where a config has the field) that keep every algorithm's compile small."""
 
 
@@ -77,16 +78,19 @@ def test_gymnasium_spec_takes_the_time_limit_and_thresholds():
 @pytest.mark.parametrize("algo", list(ALGORITHMS))
 def test_every_algorithm_counts_the_steps_the_host_took(algo, tmp_path):
     config = small_config(algo)
-    per_iteration = get_entry(algo).build(config, *make_env(ENV_ID)[:2], 60).episodes_per_iteration
+    built = get_entry(algo).build(config, *make_env(ENV_ID)[:2], 60)
+    per_iteration = built.episodes_per_iteration
     budget = {"max_episodes": 16 * per_iteration, "eval_every": 8 * per_iteration}
-    if algo == "ppo":  # a step budget of whole iterations
-        budget = {"max_episodes": 0, "max_steps": 4 * 2 * 30, "eval_every": 2}
+    fixed_rollouts = hasattr(getattr(built, "learner", built), "steps_per_iteration")
+    if fixed_rollouts:  # PPO and its hybrids: a step budget of whole iterations
+        steps = max(4 * 2 * 30, 2 * step_bounds(built, 60)[0])
+        budget = {"max_episodes": 0, "max_steps": steps, "eval_every": 2 * per_iteration}
     run = dataclasses.replace(RUN, algo=algo, **budget)
     summary = train(run, config, out=tmp_path, progress=False)
     # Every host step is a training step or an evaluation's (none masked, none lost).
     assert CountedCartPole.steps == summary["train_steps_total"] + eval_steps(tmp_path)
     assert summary["train_steps_total"] > 0
-    if algo != "ppo":
+    if not fixed_rollouts:
         assert [s["train_episodes"] for s in summary["per_seed"]] == [run.max_episodes] * 2
 
 

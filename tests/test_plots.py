@@ -96,3 +96,17 @@ def test_survival_renders_with_an_all_censored_series(tmp_path):
     for log_x in (True, False):
         path = tmp_path / f"survival-{log_x}.png"
         _png(plots.survival(series, path, "training episodes", log_x, title="CartPole-v0"))
+
+
+def test_episodes_that_vary_per_iteration_are_each_seeds_own_axis(tmp_path):
+    constant = _run("a2c")
+    constant.curves["train_episodes"] = np.cumsum(np.full((2, 120), 10.0), axis=1)
+    np.testing.assert_array_equal(constant.episodes_axis, constant.iterations * 10)
+    # PPO's rollouts end as many episodes as they happen to: seed 1 ends none at first.
+    varying = _run("eppo")
+    varying.curves["train_episodes"] = np.cumsum([[3.0] * 120, [0.0] * 20 + [5.0] * 100], axis=1)
+    assert varying.episodes_axis is None
+    xs, values = plots._on_x(varying, varying.curves["return_mean"], "episodes")
+    assert xs[0] == 0 and xs[-1] == 500
+    assert np.isnan(values[0, xs > 360]).all() and not np.isnan(values[1, xs > 360]).any()
+    _png(plots.comparison([constant, varying], tmp_path / "episodes.png", "episodes"))
