@@ -113,10 +113,22 @@ def train_small(algo: str, env_id: str, steps: int, seeds: int = 4, **overrides)
     return train(run, build_config(algo, run.preset, overrides), progress=False)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["vanilla-eppo", "eppo"])
+def test_eppo_hybrids_learn_cartpole_v1(algo):
+    summary = train_small(algo, "CartPole-v1", 120_000, population_size=4)
+    final = np.array([seed["final_eval_return"] for seed in summary["per_seed"]])
+    # A random policy scores about 22; measured: 245-500 (eppo), 386-476 (vanilla-eppo).
+    assert np.median(final) >= 200 and final.min() >= 100, final
+
+
 @pytest.mark.parametrize("algo", ["vanilla-eppo", "eppo"])
 def test_eppo_hybrids_run_on_pendulum(algo):
     summary = train_small(algo, "Pendulum-v1", 20_000, seeds=2, population_size=4)
     assert summary["preset"] == "pendulum"
-    for seed in summary["per_seed"]:
-        assert 20_000 <= seed["train_steps"] < 20_000 + 4 * 2048 + 4 * 200
+    env, env_params, spec = make_env("Pendulum-v1")
+    config = build_config(algo, "pendulum", {"population_size": 4})
+    most = algorithm.step_bounds(get_entry(algo).build(config, env, env_params, 200), 200)[1]
+    for seed in summary["per_seed"]:  # stopped after the iteration that reached the budget
+        assert 20_000 <= seed["train_steps"] < 20_000 + most
         assert np.isfinite(seed["final_eval_return"])

@@ -584,7 +584,9 @@ class EvolutionaryHybrid(Hybrid):
         state = self.next_generation(state, trained, fitness, next_key, descriptors)
         metrics |= {
             f"{self.name}/fitness_best": state.parent_fitness,
-            f"{self.name}/fitness_mean": fitness.mean(),
+            # Summed in shares: a mean of learners' lowest-float fallbacks (PPO's before any
+            # episode ended) would overflow to -inf, which the runner reads as divergence.
+            f"{self.name}/fitness_mean": (fitness / fitness.shape[0]).sum(),
         }
         return state, metrics
 
