@@ -211,7 +211,8 @@ def test_fitness_by_selection_metric(cartpole):
     for metric, values in expected.items():
         config = EA2CConfig(population_size=2, a2c_episodes=2, selection_metric=metric)
         algo = EvolutionaryA2C(config, env, env_params, spec.horizon)
-        fitness = algo.fitness({"train/return_mean": returns}, None)
+        episodes = jnp.ones(returns.shape, jnp.int32)  # A2C: one episode per update
+        fitness = algo.fitness({"train/return_mean": returns, "train/episodes": episodes}, None)
         np.testing.assert_allclose(np.asarray(fitness), values)
 
 
