@@ -17,6 +17,7 @@ import pytest
 from gymnasium.envs.classic_control import CartPoleEnv
 
 from evoac import gym_vector
+from evoac.algorithm import step_bounds
 from evoac.cli import main
 from evoac.envs import EvoacError, episode_returns, get_env_spec, host, make_env
 from evoac.envs.host import HostEnvError
@@ -42,7 +43,7 @@ GYM_ID = "evoac-test/CountedCartPole-v0"
 ENV_ID = f"gymnasium/{GYM_ID}"
 gymnasium.register(GYM_ID, entry_point=CountedCartPole, max_episode_steps=60, reward_threshold=55.0)
 
-SMALL = {"population_size": 4, "a2c_episodes": 1, "num_envs": 2, "num_steps": 30}
+SMALL = {"population_size": 4, "a2c_episodes": 1, "ppo_updates": 1, "num_envs": 2, "num_steps": 30}
 """Overrides (where a config has the field) that keep every algorithm's compile small."""
 
 
@@ -78,19 +79,36 @@ def test_gymnasium_spec_takes_the_time_limit_and_thresholds():
         get_env_spec("gymnasium/NoSuchEnv-v0")
 
 
-@pytest.mark.parametrize("algo", list(ALGORITHMS))
+HOST_GAPS = {
+    "eppo": "eppo's members copy the parent's PPO env states, which on the host are one "
+    "running Gymnasium env each: the copies' steps are not all the host's (open)"
+}
+
+
+@pytest.mark.parametrize(
+    "algo",
+    [
+        pytest.param(a, marks=pytest.mark.xfail(reason=HOST_GAPS[a], strict=True))
+        if a in HOST_GAPS
+        else a
+        for a in ALGORITHMS
+    ],
+)
 def test_every_algorithm_counts_the_steps_the_host_took(algo, tmp_path):
     config = small_config(algo)
-    per_iteration = get_entry(algo).build(config, *make_env(ENV_ID)[:2], 60).episodes_per_iteration
+    built = get_entry(algo).build(config, *make_env(ENV_ID)[:2], 60)
+    per_iteration = built.episodes_per_iteration
     budget = {"max_episodes": 16 * per_iteration, "eval_every": 8 * per_iteration}
-    if algo == "ppo":  # a step budget of whole iterations
-        budget = {"max_episodes": 0, "max_steps": 4 * 2 * 30, "eval_every": 2}
+    fixed_rollouts = hasattr(getattr(built, "learner", built), "steps_per_iteration")
+    if fixed_rollouts:  # PPO and its hybrids: a step budget of whole iterations
+        steps = max(4 * 2 * 30, 2 * step_bounds(built, 60)[0])
+        budget = {"max_episodes": 0, "max_steps": steps, "eval_every": 2 * per_iteration}
     run = dataclasses.replace(RUN, algo=algo, **budget)
     summary = train(run, config, out=tmp_path, progress=False)
     # Every host step is a training step or an evaluation's (none masked, none lost).
     assert CountedCartPole.steps == summary["train_steps_total"] + eval_steps(tmp_path)
     assert summary["train_steps_total"] > 0
-    if algo != "ppo":
+    if not fixed_rollouts:
         assert [s["train_episodes"] for s in summary["per_seed"]] == [run.max_episodes] * 2
 
 

@@ -126,6 +126,21 @@ def probability_of_improvement(
     return {"p_improvement": estimate, "ci95": ci, "p_value": p_value}
 
 
+def rate_difference(a: Sequence[bool], b: Sequence[bool], confidence: float = 0.95) -> dict:
+    """`{difference, ci95}`: rate(a) - rate(b) of two sets of seeds' outcomes, with Newcombe's
+    hybrid score interval (from the two Wilson intervals, scipy), which stays inside [-1, 1]
+    and keeps its width where a rate is 0 or 1 (a bootstrap's would collapse there)."""
+    if not len(a) or not len(b):
+        return {"difference": None, "ci95": [None, None]}
+    k_a, n_a, k_b, n_b = int(np.sum(a)), len(a), int(np.sum(b)), len(b)
+    p_a, p_b = k_a / n_a, k_b / n_b
+    ci_a = stats.binomtest(k_a, n_a).proportion_ci(confidence, method="wilson")
+    ci_b = stats.binomtest(k_b, n_b).proportion_ci(confidence, method="wilson")
+    below = np.sqrt((p_a - ci_a.low) ** 2 + (ci_b.high - p_b) ** 2)
+    above = np.sqrt((ci_a.high - p_a) ** 2 + (p_b - ci_b.low) ** 2)
+    return {"difference": p_a - p_b, "ci95": [float(p_a - p_b - below), float(p_a - p_b + above)]}
+
+
 @dataclass(frozen=True, eq=False)
 class KMCurve:
     """Kaplan-Meier survival P(T > t): `survival[i]` holds on [t[i], t[i+1]), t[0] = 0."""
@@ -233,9 +248,18 @@ class RunResults:
         return self.summary["algo"]
 
     @property
-    def episodes_axis(self) -> np.ndarray:
-        """Cumulative training episodes at the end of each iteration (the same for every seed)."""
-        return self.iterations * self.summary["episodes_per_iteration"]
+    def episodes_axis(self) -> np.ndarray | None:
+        """Cumulative training episodes at the end of each iteration, where every seed's
+        iterations spent `episodes_per_iteration` each (one axis for all seeds); None where
+        they varied (PPO's fixed-length rollouts end as many episodes as they happen to):
+        then each seed's own count is its `train_episodes` curve."""
+        shared = self.iterations * self.summary["episodes_per_iteration"]
+        counted = self.curves.get("train_episodes")
+        if counted is None:
+            return shared
+        present = ~np.isnan(counted)
+        constant = np.array_equal(counted[present], np.broadcast_to(shared, counted.shape)[present])
+        return shared if constant else None
 
 
 def load_run(run_dir: str | Path) -> RunResults:
