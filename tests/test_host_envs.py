@@ -79,21 +79,10 @@ def test_gymnasium_spec_takes_the_time_limit_and_thresholds():
         get_env_spec("gymnasium/NoSuchEnv-v0")
 
 
-HOST_GAPS = {
-    "eppo": "eppo's members copy the parent's PPO env states, which on the host are one "
-    "running Gymnasium env each: the copies' steps are not all the host's (open)"
-}
+HOST_ALGORITHMS = [a for a in ALGORITHMS if get_entry(a).host_envs]
 
 
-@pytest.mark.parametrize(
-    "algo",
-    [
-        pytest.param(a, marks=pytest.mark.xfail(reason=HOST_GAPS[a], strict=True))
-        if a in HOST_GAPS
-        else a
-        for a in ALGORITHMS
-    ],
-)
+@pytest.mark.parametrize("algo", HOST_ALGORITHMS)
 def test_every_algorithm_counts_the_steps_the_host_took(algo, tmp_path):
     config = small_config(algo)
     built = get_entry(algo).build(config, *make_env(ENV_ID)[:2], 60)
@@ -110,6 +99,16 @@ def test_every_algorithm_counts_the_steps_the_host_took(algo, tmp_path):
     assert summary["train_steps_total"] > 0
     if not fixed_rollouts:
         assert [s["train_episodes"] for s in summary["per_seed"]] == [run.max_episodes] * 2
+
+
+def test_an_algorithm_that_copies_env_states_is_refused_on_host_envs(capsys):
+    refused = [a for a in ALGORITHMS if a not in HOST_ALGORITHMS]
+    assert refused == ["eppo"]  # its members continue their parent's running episodes
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "eppo", "--env", ENV_ID, "--seeds", "1", "--max-steps", "1000"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.count("\n") == 1
+    assert f"--env {ENV_ID}: eppo copies running env states" in err
 
 
 def test_the_host_path_is_deterministic_and_skips_masked_steps():

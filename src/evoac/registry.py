@@ -46,6 +46,10 @@ class AlgorithmEntry:
     candidate_action_field: str | None = None
     """The boolean config field that makes the episodes which choose between candidates (ES
     candidates, E-A2C's selection episodes) act greedily; None: every episode samples."""
+    host_envs: bool = True
+    """Whether it trains on `gymnasium/ID` envs stepped on the host, whose running episodes
+    are real envs: an algorithm that copies env states (eppo's members continue their
+    parent's rollouts) cannot."""
     env_presets: dict[str, str] = field(default_factory=dict)
     """For an algorithm with no `paper` preset: the preset `paper` stands for on each env id
     (a key ending in `*`: the ids it prefixes, the longest such key winning; `"*"`: every
@@ -331,6 +335,7 @@ register(
     AlgorithmEntry(
         name="eppo",
         candidate_action_field="selection_greedy",
+        host_envs=False,
         description="evolutionary PPO: a population of PPO learners, best one spawns",
         config_cls=EPPOConfig,
         build=Composition(EvolutionaryHybrid, PPO),

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from evoac.algorithm import Algorithm, missing_members
 from evoac.config import validate
-from evoac.envs import EvoacError, make_env
+from evoac.envs import EvoacError, host, make_env
 from evoac.envs.host import HostEnvPool
 from evoac.jax_setup import unsplit_cpu_hint
 from evoac.registry import get_entry
@@ -99,6 +99,12 @@ class Trainer(Program):
         self.algo_config = algo_config
         self.entry = get_entry(run.algo)
         check_seeds(run)
+        if run.env_id.startswith(host.PREFIX) and not self.entry.host_envs:
+            raise EvoacError(
+                f"--env {run.env_id}: {run.algo} copies running env states, which envs stepped "
+                "on the host cannot be; train it on a JAX env (CartPole-v1, brax/NAME, your "
+                "own) or pick another algorithm"
+            )
         env, env_params, spec = make_env(run.env_id, run.vector_mode)
         algorithm = self.entry.build(algo_config, env, env_params, spec.horizon)
         if not isinstance(algorithm, Algorithm):  # a registration that misses the contract
