@@ -301,6 +301,7 @@ _VANILLA_EPPO_MOUNTAINCAR = {
 _EPPO_ENV_PRESETS = {
     "Pendulum-v1": "pendulum",
     "MountainCarContinuous-v0": "mountaincar",
+    "brax/*": "brax",
     "*": "cleanrl",
 }
 _EPPO_BUDGET = 500_000
@@ -317,11 +318,13 @@ register(
             "cleanrl": {"population_size": 10},
             "pendulum": {**_PENDULUM_PPO, "population_size": 10},
             "mountaincar": _VANILLA_EPPO_MOUNTAINCAR,
+            "brax": {**_BRAX_PPO, "population_size": 10},
         },
         preset_descriptions={
             "cleanrl": "ES population 10, std 0.1, lr 0.001 (weighted), then PPO's cleanrl "
-            "rollout and epochs; the default but on Pendulum-v1 and MountainCarContinuous-v0",
+            "rollout and epochs; the default but on Pendulum-v1, MountainCarContinuous-v0, brax/",
             "pendulum": f"ES population 10, then PPO {_PENDULUM_PPO_TEXT}; the default there",
+            "brax": f"ES population 10, then PPO {_BRAX_PPO_TEXT}; the default there",
             "mountaincar": f"sparse rewards: ES {_EXPLORE_ES_TEXT}, then PPO (cleanrl); the "
             "default on MountainCarContinuous-v0",
         },
@@ -343,12 +346,14 @@ register(
             "cleanrl": _EPPO_POPULATION,
             "pendulum": {**_PENDULUM_PPO, **_EPPO_POPULATION},
             "mountaincar": _EPPO_MOUNTAINCAR,
+            "brax": {**_BRAX_PPO, **_EPPO_POPULATION},
         },
         preset_descriptions={
-            "cleanrl": f"{_EPPO_POPULATION_TEXT}; PPO cleanrl; the default but on Pendulum-v1 "
-            "and MountainCarContinuous-v0",
+            "cleanrl": f"{_EPPO_POPULATION_TEXT}; PPO cleanrl; the default but on Pendulum-v1, "
+            "MountainCarContinuous-v0, brax/",
             "pendulum": f"{_EPPO_POPULATION_TEXT}; PPO {_PENDULUM_PPO_TEXT}; the default there",
             "mountaincar": f"{_EPPO_MOUNTAINCAR_TEXT}; the default on MountainCarContinuous-v0",
+            "brax": f"{_EPPO_POPULATION_TEXT}; PPO {_BRAX_PPO_TEXT}; the default there",
         },
         env_presets=_EPPO_ENV_PRESETS,
         default_max_episodes=0,
