@@ -161,7 +161,8 @@ register(
         presets={"cleanrl": {}, "pendulum": _PENDULUM_PPO, "brax": _BRAX_PPO},
         preset_descriptions={
             "cleanrl": "4 envs x 128 steps, 4 epochs x 4 minibatches, Adam 2.5e-4 annealed, "
-            "clip 0.2, GAE 0.95, 64x64 tanh (CleanRL ppo.py); the default but on Pendulum-v1",
+            "clip 0.2, GAE 0.95, 64x64 tanh (CleanRL ppo.py); the default but on Pendulum-v1, "
+            "brax/",
             "pendulum": f"{_PENDULUM_PPO_TEXT}; the default there",
             "brax": f"{_BRAX_PPO_TEXT}; the default there",
         },
