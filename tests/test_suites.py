@@ -2,6 +2,7 @@
 
 import csv
 import json
+import sys
 
 import pytest
 
@@ -56,12 +57,19 @@ def test_the_suite_writes_tables_comparisons_and_figures_in_env_steps(small_suit
     for figure in ("comparison-steps.png", "survival-steps.png"):
         assert (env_out / "figures" / figure).stat().st_size > 0
     assert f"## {MCC}" in (small_suite / "suite.md").read_text()
+    assert "P(A > B) on final return" in table  # the comparison for envs with no solve score
+
+
+def test_evoac_plot_redraws_a_suite_from_its_results_files(small_suite, tmp_path):
+    cli.main(["plot", str(small_suite), "--out", str(tmp_path / "again")])
+    again = (tmp_path / "again" / "suite.md").read_text()
+    assert again == (small_suite / "suite.md").read_text()
 
 
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--suite", "eppo"], "suite eppo needs brax/inverted_pendulum, which is not available"),
+        (["--suite", "eppo"], "brax/inverted_pendulum needs Brax, the brax extra"),
         (["--suite", "eppo", "--envs", "CartPole-v1"], "--envs 'CartPole-v1' is not in suite eppo"),
         (["--suite", "nope"], "--suite 'nope' is unknown; valid suites: eppo"),
         (["--envs", MCC], "--envs and --max-steps go with --suite"),
@@ -69,7 +77,10 @@ def test_the_suite_writes_tables_comparisons_and_figures_in_env_steps(small_suit
     ],
     ids=["unavailable-env", "env-not-in-suite", "unknown-suite", "envs-alone", "bad-budget"],
 )
-def test_bad_suite_arguments_fail_in_one_line_before_training(tmp_path, capsys, argv, message):
+def test_bad_suite_arguments_fail_in_one_line_before_training(
+    tmp_path, capsys, monkeypatch, argv, message
+):
+    monkeypatch.setitem(sys.modules, "brax", None)  # as if the brax extra were not installed
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["reproduce", *argv, "--out", str(tmp_path / "r"), "--quiet"])
     err = capsys.readouterr().err.strip()

@@ -49,6 +49,14 @@ def test_an_episode_budget_that_ends_seeds_first_cuts_the_step_budget(make_run):
     assert survival.budget(run, "episodes") == 38  # the other seed: its step budget first
 
 
+def test_what_a_seed_reached_past_a_step_budget_is_censored_at_it(make_run):
+    run = step_budgeted(make_run("a2c", 1, [None] * 2, [None] * 2, 40), max_steps=5000)
+    run.summary["per_seed"][0]["solved_steps"] = 4000
+    run.summary["per_seed"][1]["solved_steps"] = 5003  # in the last iteration, past the budget
+    t = survival.times(run, "solved", "steps")
+    assert t.events == [4000, None] and t.censored_at == [5000, 5000] and t.budget == 5000
+
+
 def test_source_shares_count_the_seeds_that_hit(make_run):
     run = make_run("vanilla-ea2c", 51, [1, 1, 2, None], [None] * 4, 5)
     for seed, source in zip(

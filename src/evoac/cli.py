@@ -434,12 +434,18 @@ def plot(
     out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/plots"),
 ) -> None:
     """Redraw tables and figures from results files, without training; a sweep directory
-    alone: its sweep.csv, best.md and figures."""
+    alone: its sweep.csv, best.md and figures; a `reproduce --suite` directory: its tables."""
     import json
 
     from evoac import sweep
     from evoac.reproduce import report
 
+    if len(run_dirs) == 1 and (run_dirs[0] / "suite.json").is_file():
+        from evoac.suites import report_suite_dir
+
+        paths = report_suite_dir(run_dirs[0], out)
+        print(f"wrote {len(paths)} files to {out}")
+        return
     if len(run_dirs) == 1 and sweep.is_sweep_dir(run_dirs[0]):
         trials, rank_by = sweep.load_sweep(run_dirs[0])
         paths = sweep.write_report(trials, run_dirs[0], out, rank_by)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import combinations
 from pathlib import Path
 from typing import Any
 
@@ -170,10 +171,19 @@ def run_suite(
     run_dirs = {env.env_id: [d for _, _, d in jobs] for env, jobs in plan}
     atomic_write(
         prepare_out_dir(out) / "suite.json",
-        json.dumps({"suite": name, "runs": {k: [str(d) for d in v] for k, v in run_dirs.items()}},
+        json.dumps({"suite": name,  # run directories relative to `out`, so that it can move
+                    "runs": {k: [str(d.relative_to(out)) for d in v] for k, v in run_dirs.items()}},
                    indent=2),
     )  # fmt: skip
     return report_suite(run_dirs, out, suite.description)
+
+
+def report_suite_dir(suite_dir: str | Path, out: str | Path) -> dict[str, Path]:
+    """`report_suite` of the suite that `run_suite` trained into `suite_dir` (its suite.json)."""
+    suite_dir = Path(suite_dir)
+    record = json.loads((suite_dir / "suite.json").read_text())
+    runs = {env: [suite_dir / d for d in dirs] for env, dirs in record["runs"].items()}
+    return report_suite(runs, out, get_suite(record["suite"]).description)
 
 
 def _slug(env_id: str) -> str:
@@ -231,7 +241,7 @@ def report_suite(
         finals = {plots.run_label(run): _finals(run) for run in runs}
         table = steps_table(rows, finals)
         pairs = [p for p in comparisons(runs) if p["unit"] == "steps"]
-        text = f"## {env_id}\n\n{table}\n{_comparisons_steps(pairs)}"
+        text = f"## {env_id}\n\n{table}\n{_comparisons_steps(pairs)}\n{_final_comparisons(runs)}"
         paths[f"{env_id}/table.md"] = env_out / "table.md"
         atomic_write(env_out / "table.md", text + "\n" + STEPS_DEFINITIONS + DEFINITIONS + "\n")
         paths[f"{env_id}/table.csv"] = env_out / "table.csv"
@@ -253,6 +263,32 @@ def report_suite(
 
 def _finals(run: RunResults) -> dict:
     return analysis.describe([p["final_eval_return"] for p in run.summary["per_seed"]])
+
+
+def _final_comparisons(runs: Sequence[RunResults]) -> str:
+    """P(a seed of A ends with a higher final evaluation return than a seed of B), every pair:
+    the comparison that remains where an env has no solve score."""
+    out = [
+        "P(A > B) on final return: probability that a seed of A ends with a higher final "
+        "evaluation return than a seed of B, ties half, with its 95% bootstrap CI and the "
+        "Mann-Whitney U p-value.\n",
+        "| A | B | P(A > B) [95% CI], p |",
+        "|---|---|---|",
+    ]
+    for a, b in combinations(runs, 2):
+        # Higher is better: negated, the returns read as "fewer" for the shared statistic.
+        x, y = ([-p["final_eval_return"] for p in r.summary["per_seed"]] for r in (a, b))
+        stat = analysis.probability_of_improvement(x, y)
+        cell = _p_cell(
+            {
+                "p_a_fewer_episodes": stat["p_improvement"],
+                "ci95_lo": stat["ci95"][0],
+                "ci95_hi": stat["ci95"][1],
+                "mannwhitney_p": stat["p_value"],
+            }
+        )
+        out.append(f"| {plots.run_label(a)} | {plots.run_label(b)} | {cell} |")
+    return "\n".join(out) + "\n"
 
 
 def _comparisons_steps(pairs: Sequence[dict]) -> str:

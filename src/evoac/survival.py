@@ -62,7 +62,16 @@ def times(run: RunResults, measure: str, unit: str, marks: int = SOLVED_MARKS) -
     else:
         events = [p.get(_PER_SEED_KEY[measure, unit]) for p in per_seed]
     censored_at = [float(p[_FOLLOW_UP_KEY[unit]]) for p in per_seed]
-    return Times(events, censored_at, budget(run, unit))
+    cut = budget(run, unit)
+    if unit == "steps" and run.summary.get("max_steps", 0):
+        # A seed's last iteration may overshoot a step budget: what it reached past the
+        # budget is not within it, so such a seed is censored there like one that never got.
+        late = [e is not None and e > cut for e in events]
+        events = [None if past else e for e, past in zip(events, late, strict=True)]
+        censored_at = [
+            min(c, cut) if past else c for c, past in zip(censored_at, late, strict=True)
+        ]
+    return Times(events, censored_at, cut)
 
 
 def budget(run: RunResults, unit: str) -> float:
