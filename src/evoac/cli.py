@@ -363,7 +363,9 @@ def reproduce(
     seeds: Annotated[
         int | None, typer.Option(help="seeds per algorithm [100; a suite's own]")
     ] = None,
-    out: Annotated[Path, typer.Option(help="output directory")] = Path("runs/reproduce"),
+    out: Annotated[
+        Path | None, typer.Option(help="output directory [runs/reproduce; runs/suite-NAME]")
+    ] = None,
     preset: Annotated[
         str | None,
         typer.Option(
@@ -409,6 +411,8 @@ def reproduce(
     for flag, value in bounded.items():
         if value is not None and value < 1:
             raise EvoacError(f"{flag}={value} is out of range; expected >= 1")
+    if out is None:
+        out = Path("runs") / (f"suite-{suite}" if suite is not None else "reproduce")
     if suite is not None:
         from evoac.suites import run_suite
 
