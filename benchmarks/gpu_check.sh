@@ -25,7 +25,7 @@ export EVOAC_COMPILATION_CACHE=${EVOAC_COMPILATION_CACHE:-/tmp/evoac-gpu-cache}
 export PYTHONUNBUFFERED=1
 
 if [ -n "${GPU_CHECK_TINY:-}" ]; then
-  suite=(--seeds 2 --max-steps 4096 --envs MountainCarContinuous-v0)
+  suite=(--seeds 2 --max-steps 12000 --envs MountainCarContinuous-v0)
   throughput=(--quick --seeds 2 --algos a2c --no-default-eval)
   suite_limit=300 throughput_limit=300
 else
