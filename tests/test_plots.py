@@ -110,3 +110,11 @@ def test_episodes_that_vary_per_iteration_are_each_seeds_own_axis(tmp_path):
     assert xs[0] == 0 and xs[-1] == 500
     assert np.isnan(values[0, xs > 360]).all() and not np.isnan(values[1, xs > 360]).any()
     _png(plots.comparison([constant, varying], tmp_path / "episodes.png", "episodes"))
+
+
+def test_iterations_before_any_episode_finished_are_not_drawn():
+    run = _run("ppo")
+    run.curves["return_mean"][:, :8] = np.finfo(np.float32).min  # PPO's "none finished yet"
+    _, values, _ = plots._smoothed_returns(run, "steps")
+    drawn = values[~np.isnan(values)]
+    assert drawn.size and drawn.min() >= 0.0  # CartPole-like returns only, no -3.4e38

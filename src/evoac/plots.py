@@ -162,8 +162,14 @@ def _on_x(run: RunResults, matrix: np.ndarray, x: str) -> tuple[np.ndarray, np.n
     return grid, out
 
 
+NO_RETURN_BELOW = -1e30
+"""Training returns below this are a learner's "no episode finished yet" (PPO's `NO_RETURN`,
+the lowest float32): not drawn."""
+
+
 def _smoothed_returns(run: RunResults, x: str) -> tuple[np.ndarray, np.ndarray, int]:
     returns = run.curves["return_mean"]
+    returns = np.where(returns < NO_RETURN_BELOW, np.nan, returns)
     window = max(1, returns.shape[1] // 50)  # about 50 windows across the run
     xs, values = _on_x(run, smooth(returns, window), x)
     return xs, values, window
