@@ -137,7 +137,7 @@ def table_rows(run: RunResults) -> list[dict[str, Any]]:
     return rows
 
 
-def _num(value: Any, digits: int = 0) -> str:
+def number_cell(value: Any, digits: int = 0) -> str:
     if value is None:
         return "–"
     if isinstance(value, float):
@@ -150,7 +150,7 @@ def _reached(row: dict, value: Any) -> str:
     return f">{row['budget']:,.0f}" if value is None else f"{value:,.0f}"
 
 
-def _km(row: dict, measure: str) -> str:
+def km_cell(row: dict, measure: str) -> str:
     """'median [lo, hi]' of the Kaplan-Meier estimate, '>B' where not reached."""
     median = row[f"{measure}_km_median"]
     lo, hi = row[f"{measure}_km_ci95_lo"], row[f"{measure}_km_ci95_hi"]
@@ -161,7 +161,9 @@ def _paper(episodes: dict, iterations: dict) -> str:
     hit, converged = episodes["paper_first_hit"], iterations["paper_converged_iteration"]
     if hit is None and converged is None:
         return "–"
-    return f"{_num(hit)} eps; ~{_num(converged)} it." if converged else f"{_num(hit)} eps"
+    if converged:
+        return f"{number_cell(hit)} eps; ~{number_cell(converged)} it."
+    return f"{number_cell(hit)} eps"
 
 
 def table_markdown(rows: Sequence[dict]) -> str:
@@ -184,17 +186,17 @@ def table_markdown(rows: Sequence[dict]) -> str:
     for (algo, preset, variant), units in by_run.items():
         e, i, s = units["episodes"], units["iterations"], units["steps"]
         main.append(
-            f"| {algo} | {preset} | {variant} | {e['seeds']} | {_km(e, 'first_hit')} | "
-            f"{_km(i, 'first_hit')} | {e['first_hit_rate']:.0%} | {_km(e, 'solved')} | "
-            f"{_km(i, 'solved')} | {e['solved_rate']:.0%} | {e['first_hit_sources'] or '–'} | "
+            f"| {algo} | {preset} | {variant} | {e['seeds']} | {km_cell(e, 'first_hit')} | "
+            f"{km_cell(i, 'first_hit')} | {e['first_hit_rate']:.0%} | {km_cell(e, 'solved')} | "
+            f"{km_cell(i, 'solved')} | {e['solved_rate']:.0%} | {e['first_hit_sources'] or '–'} | "
             f"{_paper(e, i)} |"
         )
         extra.append(
             f"| {algo} | {preset} | {variant} | {e['budget']:,.0f} | {i['budget']:,.0f} | "
-            f"{_num(e['first_hit_rmst'])} | {_num(i['first_hit_rmst'], 1)} | "
-            f"{_reached(s, s['first_hit_km_median'])} | {_num(e['solved_rmst'])} | "
-            f"{_num(i['solved_rmst'], 1)} | {_reached(s, s['solved_km_median'])} | "
-            f"{_num(e['first_hit_mean'])} | {_num(e['solved_mean'])} |"
+            f"{number_cell(e['first_hit_rmst'])} | {number_cell(i['first_hit_rmst'], 1)} | "
+            f"{_reached(s, s['first_hit_km_median'])} | {number_cell(e['solved_rmst'])} | "
+            f"{number_cell(i['solved_rmst'], 1)} | {_reached(s, s['solved_km_median'])} | "
+            f"{number_cell(e['first_hit_mean'])} | {number_cell(e['solved_mean'])} |"
         )
     return "\n".join(main) + "\n\n" + "\n".join(extra) + "\n"
 
@@ -241,7 +243,7 @@ COMPARISON_COLUMNS = (
 )
 
 
-def _p_cell(r: dict) -> str:
+def p_cell(r: dict) -> str:
     if r["p_a_fewer_episodes"] is None:
         return "–"
     return (
@@ -266,13 +268,13 @@ def comparisons_markdown(rows: Sequence[dict]) -> str:
     for (measure, a, b), by_unit in cells.items():
         out.append(
             f"| {measure} | {a} | {b} | "
-            + " | ".join(_p_cell(by_unit[u]) if u in by_unit else "–" for u in UNITS)
+            + " | ".join(p_cell(by_unit[u]) if u in by_unit else "–" for u in UNITS)
             + " |"
         )
     return "\n".join(out) + "\n"
 
 
-def _csv(rows: Sequence[dict], columns: Sequence[str]) -> str:
+def csv_text(rows: Sequence[dict], columns: Sequence[str]) -> str:
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=list(columns), lineterminator="\n")
     writer.writeheader()
@@ -323,14 +325,14 @@ def report(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Path]:
         "verdict.csv": out / "verdict.csv",
     }
     atomic_write(paths["table.md"], title + table_markdown(rows) + "\n" + DEFINITIONS + "\n")
-    atomic_write(paths["table.csv"], _csv(rows, TABLE_COLUMNS))
+    atomic_write(paths["table.csv"], csv_text(rows, TABLE_COLUMNS))
     judged = verdict.judge(runs)
     verdict_md = verdict.markdown(judged, len(runs[0].summary["seeds"]))
     pairs = comparisons(runs)
     atomic_write(paths["comparisons.md"], comparisons_markdown(pairs) + "\n" + verdict_md)
-    atomic_write(paths["comparisons.csv"], _csv(pairs, COMPARISON_COLUMNS))
+    atomic_write(paths["comparisons.csv"], csv_text(pairs, COMPARISON_COLUMNS))
     atomic_write(paths["verdict.md"], verdict_md)
-    atomic_write(paths["verdict.csv"], _csv(judged, verdict.COLUMNS))
+    atomic_write(paths["verdict.csv"], csv_text(judged, verdict.COLUMNS))
     for run in runs:
         tag = f"{run.algo}-{run.summary.get('preset', '')}"
         if run.summary.get("variant"):

@@ -23,11 +23,11 @@ from evoac.envs import EvoacError, get_env_spec, make_env
 from evoac.registry import build_config, get_entry, resolve_preset
 from evoac.reproduce import (
     DEFINITIONS,
-    _csv,
-    _km,
-    _num,
-    _p_cell,
     comparisons,
+    csv_text,
+    km_cell,
+    number_cell,
+    p_cell,
     survival_series,
     table_rows,
     train_jobs,
@@ -215,10 +215,11 @@ def steps_table(rows: Sequence[dict], finals: Mapping[str, dict]) -> str:
         lo, hi = final["ci95"]
         out.append(
             f"| {row['algo']} | {row['preset']} | {row['seeds']} | {row['budget']:,.0f} | "
-            f"{_km(row, 'first_hit')} | {_num(row['first_hit_rmst'])} | "
-            f"{row['first_hit_rate']:.0%} | {_km(row, 'solved')} | {_num(row['solved_rmst'])} | "
-            f"{row['solved_rate']:.0%} | {_num(final['iqm'], 1)} [{_num(lo, 1)}, {_num(hi, 1)}] | "
-            f"{_num(final['mean'], 1)} | {_num(row['wall_time_s'])} |"
+            f"{km_cell(row, 'first_hit')} | {number_cell(row['first_hit_rmst'])} | "
+            f"{row['first_hit_rate']:.0%} | {km_cell(row, 'solved')} | "
+            f"{number_cell(row['solved_rmst'])} | {row['solved_rate']:.0%} | "
+            f"{number_cell(final['iqm'], 1)} [{number_cell(lo, 1)}, {number_cell(hi, 1)}] | "
+            f"{number_cell(final['mean'], 1)} | {number_cell(row['wall_time_s'])} |"
         )
     return "\n".join(out) + "\n"
 
@@ -245,9 +246,9 @@ def report_suite(
         paths[f"{env_id}/table.md"] = env_out / "table.md"
         atomic_write(env_out / "table.md", text + "\n" + STEPS_DEFINITIONS + DEFINITIONS + "\n")
         paths[f"{env_id}/table.csv"] = env_out / "table.csv"
-        atomic_write(env_out / "table.csv", _csv(rows, [*rows[0]]))
+        atomic_write(env_out / "table.csv", csv_text(rows, [*rows[0]]))
         paths[f"{env_id}/comparisons.csv"] = env_out / "comparisons.csv"
-        atomic_write(env_out / "comparisons.csv", _csv(pairs, [*pairs[0]]) if pairs else "")
+        atomic_write(env_out / "comparisons.csv", csv_text(pairs, [*pairs[0]]) if pairs else "")
         paths[f"{env_id}/comparison-steps"] = plots.comparison(
             runs, fig_dir / "comparison-steps.png", "steps"
         )
@@ -279,7 +280,7 @@ def _final_comparisons(runs: Sequence[RunResults]) -> str:
         # Higher is better: negated, the returns read as "fewer" for the shared statistic.
         x, y = ([-p["final_eval_return"] for p in r.summary["per_seed"]] for r in (a, b))
         stat = analysis.probability_of_improvement(x, y)
-        cell = _p_cell(
+        cell = p_cell(
             {
                 "p_a_fewer_episodes": stat["p_improvement"],
                 "ci95_lo": stat["ci95"][0],
@@ -299,5 +300,5 @@ def _comparisons_steps(pairs: Sequence[dict]) -> str:
         "| measure | A | B | P(A < B) [95% CI], p |",
         "|---|---|---|---|",
     ]
-    out += [f"| {p['measure']} | {p['a']} | {p['b']} | {_p_cell(p)} |" for p in pairs]
+    out += [f"| {p['measure']} | {p['a']} | {p['b']} | {p_cell(p)} |" for p in pairs]
     return "\n".join(out) + "\n"
