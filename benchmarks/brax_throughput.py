@@ -23,12 +23,11 @@ import argparse
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from throughput import cpu_name, fmt, load_average, ratio  # noqa: E402
+from throughput import cpu_name, fmt, load_average, ratio, time_over_seeds  # noqa: E402
 
 TARGET = 0.5
 
@@ -36,9 +35,6 @@ TARGET = 0.5
 def ceiling(env_id: str, seeds: int, num_envs: int, steps: int) -> dict:
     """Raw Brax steps/s at `seeds x num_envs` envs (see the module docstring)."""
     import jax
-    import numpy as np
-    from jax.sharding import Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as P
 
     from evoac.envs import get_env_spec
     from evoac.runner import split_devices
@@ -58,25 +54,9 @@ def ceiling(env_id: str, seeds: int, num_envs: int, steps: int) -> dict:
 
         return jax.lax.scan(step, state, jax.random.split(key, steps))[1].sum()
 
-    fn = jax.vmap(one_seed)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-    devices = split_devices(seeds)
-    if devices > 1:
-        mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))
-        fn = jax.shard_map(
-            fn, mesh=mesh, in_specs=P("seeds"), out_specs=P("seeds"), check_vma=False
-        )
-        keys = jax.device_put(keys, NamedSharding(mesh, P("seeds")))
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(keys).compile()
-    compile_s = time.perf_counter() - start
-    best_s = float("inf")
-    for _ in range(3):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(keys))
-        best_s = min(best_s, time.perf_counter() - start)
-    total = seeds * num_envs * steps
-    return {"steps_per_s": total / best_s, "compile_s": compile_s, "devices": devices}
+    timed = time_over_seeds(one_seed, keys, split_devices(seeds))
+    return {"steps_per_s": seeds * num_envs * steps / timed["best_s"], **timed}
 
 
 def training(algo: str, env_id: str, seeds: int, steps: int) -> dict:

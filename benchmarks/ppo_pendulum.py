@@ -48,7 +48,7 @@ from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from throughput import _rss_mb, cpu_name, fmt, load_average, ratio  # noqa: E402
+from throughput import _rss_mb, cpu_name, fmt, load_average, ratio, time_over_seeds  # noqa: E402
 
 ENV_ID = "Pendulum-v1"
 EVAL_EPISODES = 100
@@ -98,9 +98,6 @@ def worker_ceiling(seeds: int, steps: int) -> dict:
 
     evoac.configure_jax()
     import jax
-    import numpy as np
-    from jax.sharding import Mesh, NamedSharding
-    from jax.sharding import PartitionSpec as P
 
     from evoac.envs import make_env
     from evoac.registry import build_config, get_entry
@@ -120,26 +117,10 @@ def worker_ceiling(seeds: int, steps: int) -> dict:
         keys = jax.random.split(key, iterations)
         return jax.lax.scan(one, ppo.init(init_key), keys)[1].sum()
 
-    fn = jax.vmap(rollouts)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
-    devices = split_devices(seeds)
-    if devices > 1:
-        mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))
-        fn = jax.shard_map(
-            fn, mesh=mesh, in_specs=P("seeds"), out_specs=P("seeds"), check_vma=False
-        )
-        keys = jax.device_put(keys, NamedSharding(mesh, P("seeds")))
-    start = time.perf_counter()
-    compiled = jax.jit(fn).lower(keys).compile()
-    compile_s = time.perf_counter() - start
-    best_s = float("inf")
-    for _ in range(3):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(keys))
-        best_s = min(best_s, time.perf_counter() - start)
+    timed = time_over_seeds(rollouts, keys, split_devices(seeds))
     total = seeds * iterations * ppo.steps_per_iteration
-    return {"steps": total, "best_s": best_s, "steps_per_s": total / best_s,
-            "compile_s": compile_s, "devices": devices}  # fmt: skip
+    return {"steps": total, "steps_per_s": total / timed["best_s"], **timed}
 
 
 def _zoo_kwargs(sde: bool) -> dict:

@@ -56,6 +56,32 @@ TARGETS_TEXT = """\
 """
 
 
+def time_over_seeds(per_seed, keys, devices: int, repeats: int = 3) -> dict:
+    """`jax.vmap(per_seed)` over `keys` (one per seed), split over `devices` CPU devices as the
+    runner splits seeds: its compile time and the fastest of `repeats` calls."""
+    import jax
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    fn = jax.vmap(per_seed)
+    if devices > 1:
+        mesh = Mesh(np.array(jax.devices()[:devices]), ("seeds",))
+        fn = jax.shard_map(
+            fn, mesh=mesh, in_specs=P("seeds"), out_specs=P("seeds"), check_vma=False
+        )
+        keys = jax.device_put(keys, NamedSharding(mesh, P("seeds")))
+    start = time.perf_counter()
+    compiled = jax.jit(fn).lower(keys).compile()
+    compile_s = time.perf_counter() - start
+    best_s = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(keys))
+        best_s = min(best_s, time.perf_counter() - start)
+    return {"best_s": best_s, "compile_s": compile_s, "devices": devices}
+
+
 # ---- workers: each runs in its own process and prints one JSON line --------------------------
 
 
