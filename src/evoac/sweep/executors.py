@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import os
 import socket
+import threading
+import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -89,6 +91,15 @@ def _start_worker(devices: int) -> None:
     slower (benchmarks/sweep_workers.py)."""
     os.environ["OMP_NUM_THREADS"] = str(devices)
     configure_jax(cpu_devices=devices)
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    """End this worker once the sweep that spawned it is gone (a `kill` of the sweep reaches
+    only its own process): its trial resumes from its checkpoint with `--resume`."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
 
 
 def run_local(
