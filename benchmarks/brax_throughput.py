@@ -59,8 +59,12 @@ def ceiling(env_id: str, seeds: int, num_envs: int, steps: int) -> dict:
     return {"steps_per_s": seeds * num_envs * steps / timed["best_s"], **timed}
 
 
-def training(algo: str, env_id: str, seeds: int, steps: int) -> dict:
-    """Two runs of `algo`: the first compiles (cold cache), the second is the steady one."""
+def training(
+    algo: str, env_id: str, seeds: int, steps: int, overrides: dict, seed_group: int = 0
+) -> dict:
+    """Two runs of `algo` (its preset with `overrides`): the first compiles (cold cache), the
+    second is the steady one."""
+    from evoac.registry import build_config
     from evoac.runner import RunConfig, train
 
     horizon_episodes = 10**9  # no evaluation before the end of the budget
@@ -73,9 +77,11 @@ def training(algo: str, env_id: str, seeds: int, steps: int) -> dict:
         eval_every=horizon_episodes,
         eval_episodes=1,
         early_stop=False,
+        seed_group=seed_group,
     )
-    first = train(run, progress=False)
-    again = train(run, progress=False)
+    config = build_config(algo, overrides=overrides, env_id=env_id)
+    first = train(run, config, progress=False)
+    again = train(run, config, progress=False)
     steady_s = again["wall_time_s"] - again["compile_time_s"]
     return {
         "preset": first["preset"],
@@ -94,7 +100,12 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--steps", type=int, default=100_000, help="training steps per seed")
     parser.add_argument("--ceiling-steps", type=int, default=500, help="scan length per env")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help="as evoac train's"
+    )
+    parser.add_argument("--seed-group", type=int, default=0, help="as evoac train's")
     opts = parser.parse_args()
+    overrides = dict(item.split("=", 1) for item in opts.set)
 
     # An empty cache: the first run's compile is what a first `evoac train` pays.
     os.environ["EVOAC_COMPILATION_CACHE"] = tempfile.mkdtemp(prefix="evoac-brax-bench-")
@@ -109,7 +120,7 @@ def main() -> None:
             print(f"{algo}: not registered here, skipped")
             continue
         num_envs = getattr(build_config(algo, env_id=opts.env), "num_envs", 1)
-        trained = training(algo, opts.env, opts.seeds, opts.steps)
+        trained = training(algo, opts.env, opts.seeds, opts.steps, overrides, opts.seed_group)
         raw = ceiling(opts.env, opts.seeds, num_envs, opts.ceiling_steps)
         share = ratio(trained["steps_per_s"], raw["steps_per_s"])
         print(
