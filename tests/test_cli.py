@@ -258,6 +258,8 @@ def test_list_mentions_every_algorithm_env_and_preset(cli):
     for env_id in ENV_SPECS:
         assert env_id in stdout
     assert "--preset paper" in stdout
+    # Which preset a run naming none gets (the zoo's off the paper's envs).
+    assert "acrobot on Acrobot-v1" in stdout.split("default presets")[1].split("strategies")[0]
 
 
 def test_train_help_lists_options_and_config_fields(cli):

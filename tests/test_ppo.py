@@ -326,7 +326,7 @@ def test_ppo_without_a_preset_takes_its_envs_tuned_one(tmp_path, capsys):
     assert resolve_preset("a2c", "paper", "Pendulum-v1") == "paper"
     argv = ["train", "ppo", "--env", "Pendulum-v1", "--seeds", "1", "--max-steps", "2048"]
     cli.main([*argv, "--eval-episodes", "1", "--quiet", "--out", str(tmp_path / "run")])
-    assert "trained with preset pendulum, its preset for Pendulum-v1" in capsys.readouterr().out
+    assert "trained with preset pendulum, ppo's for Pendulum-v1" in capsys.readouterr().out
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["preset"] == "pendulum"
 

@@ -48,3 +48,37 @@ def test_variants_follow_the_setting_that_makes_candidates_act_greedily():
     extra = build_config("ea2c", "mountaincar")
     assert variants("ea2c", extra) == ("greedy", "sampled")
     assert variant_overrides("ea2c", extra, "sampled") == {"selection_greedy": False}
+
+
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+def test_a_run_naming_no_preset_gets_the_papers_on_its_envs_and_the_zoos_elsewhere(name):
+    from evoac.registry import DEFAULT_PRESET, PAPER_ENVS, default_max_episodes, resolve_preset
+
+    entry = get_entry(name)
+    for env_id in PAPER_ENVS:
+        expected = "paper" if "paper" in entry.presets else resolve_preset(name, "paper", env_id)
+        assert resolve_preset(name, DEFAULT_PRESET, env_id) == expected
+    for env_id in ("CartPole-v1", "Acrobot-v1", "Pendulum-v1", "MountainCarContinuous-v0"):
+        preset = resolve_preset(name, DEFAULT_PRESET, env_id)
+        zoo = entry.env_presets.get(env_id, entry.env_presets.get("*"))
+        assert preset == zoo and preset in entry.presets
+        assert resolve_preset(name, DEFAULT_PRESET, f"gymnasium/{env_id}") == preset
+        assert default_max_episodes(name, env_id) == entry.env_budgets.get(
+            env_id, entry.default_max_episodes
+        )
+    # Named presets are kept; an env the zoo does not know gets the paper's (or the "*" one).
+    assert resolve_preset(name, "tuned", "Acrobot-v1") == "tuned"
+    fallback = "paper" if "paper" in entry.presets else entry.env_presets["*"]
+    assert resolve_preset(name, DEFAULT_PRESET, "my_envs:make") == fallback
+
+
+def test_the_default_budget_and_preset_follow_the_env_and_named_ones_win():
+    from evoac.api import configure
+
+    run, config = configure("a2c", {"env_id": "Pendulum-v1"})
+    assert (run.preset, run.max_episodes) == ("pendulum", 5000)  # the zoo's budget there
+    assert config == build_config("a2c", "pendulum")
+    run, _ = configure("a2c", {"env_id": "Pendulum-v1", "preset": "paper", "max_episodes": 300})
+    assert (run.preset, run.max_episodes) == ("paper", 300)
+    run, _ = configure("a2c", {"env_id": "CartPole-v0"})
+    assert (run.preset, run.max_episodes) == ("paper", 1000)

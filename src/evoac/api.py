@@ -30,7 +30,7 @@ import numpy as np
 from evoac.config import FieldError, validate
 from evoac.envs import EvoacError
 from evoac.policy import PARAMS_FILE, Policy, TrainedRun, trained_run
-from evoac.registry import build_config, get_entry, resolve_preset
+from evoac.registry import build_config, default_max_episodes, get_entry, resolve_preset
 from evoac.runner import (
     RUN_FILES,
     RunConfig,
@@ -165,11 +165,12 @@ def configure(
     settings = dict(run_settings)
     if isinstance(settings.get("num_seeds"), list | tuple):  # seed ids; RunConfig counts them
         settings["seed_ids"] = tuple(settings.pop("num_seeds"))
+    env_id = settings.get("env_id", RunConfig.env_id)
     if settings.get("max_episodes") is None:  # a step budget alone is not cut by a default one
-        settings["max_episodes"] = 0 if settings.get("max_steps") else entry.default_max_episodes
+        default = default_max_episodes(algo, env_id)
+        settings["max_episodes"] = 0 if settings.get("max_steps") else default
         if not settings.get("max_steps") and not settings["max_episodes"]:
             settings["max_steps"] = entry.default_max_steps
-    env_id = settings.get("env_id", RunConfig.env_id)
     settings["preset"] = resolve_preset(algo, settings.get("preset", RunConfig.preset), env_id)
     algo_config = build_config(algo, settings["preset"], dict(overrides or {}))
     return validate(RunConfig(algo=algo, **settings)), algo_config

@@ -278,12 +278,18 @@ def train(
             overwrite=overwrite,
             log=LogSettings.parse(log, log_per_seed),
         )
-    if run_config.preset != run["preset"]:  # said after the run: bad input stays one line
-        print(
-            f"{algo} has no {run['preset']} preset: trained with preset {run_config.preset}, "
-            f"its preset for {run_config.env_id} (`evoac list`)"
-        )
+    if run_config.preset not in (run["preset"], "paper"):  # after the run: bad input stays 1 line
+        print(_preset_note(algo, run["preset"], run_config.preset, run_config.env_id))
     _print_summary(result.summary, out)
+
+
+def _preset_note(algo: str, asked: str, preset: str, env_id: str) -> str:
+    """What a run that named no preset (or `paper`, which `algo` lacks) trained with."""
+    head = f"{algo} has no paper preset: " if asked == "paper" else ""
+    return (
+        f"{head}trained with preset {preset}, {algo}'s for {env_id} (benchmarks/zoo.md; "
+        "--preset NAME for another, `evoac list`)"
+    )
 
 
 def _path_safe(env_id: str) -> str:
@@ -405,9 +411,25 @@ def list_all() -> None:
         ],
     )
     _print_table(
+        "default presets (a run naming no --preset; benchmarks/zoo.md):",
+        [(name, _default_presets(name)) for name in ALGORITHMS],
+    )
+    _print_table(
         f"strategies (--strategy NAME, for {', '.join(_strategy_algorithms())}):",
         list(STRATEGY_DESCRIPTIONS.items()),
     )
+
+
+def _default_presets(algo: str) -> str:
+    """`preset on ENV, ENV; ...; preset elsewhere`: what `algo` trains with by default."""
+    from evoac.registry import DEFAULT_PRESET, PAPER_ENVS, get_entry, resolve_preset
+
+    keys = [key for key in get_entry(algo).env_presets if key != "*"]
+    envs: dict[str, list[str]] = {}
+    for env_id in dict.fromkeys([*PAPER_ENVS, *keys]):
+        envs.setdefault(resolve_preset(algo, DEFAULT_PRESET, env_id), []).append(env_id)
+    shown = [f"{preset} on {', '.join(ids)}" for preset, ids in envs.items()]
+    return "; ".join([*shown, f"{resolve_preset(algo, DEFAULT_PRESET, '')} elsewhere"])
 
 
 def _print_table(title: str, rows: list[tuple[str, str]]) -> None:

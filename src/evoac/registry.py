@@ -50,10 +50,13 @@ class AlgorithmEntry:
     """Whether it trains on `gymnasium/ID` envs stepped on the host, whose running episodes
     are real envs: an algorithm that copies env states (eppo's members continue their
     parent's rollouts) cannot."""
+    env_budgets: dict[str, int] = field(default_factory=dict)
+    """A default episode budget on an env other than `default_max_episodes` (the zoo's, for
+    an env whose tuned preset needs more episodes); ids as `env_presets`' keys, exact."""
     env_presets: dict[str, str] = field(default_factory=dict)
-    """For an algorithm with no `paper` preset: the preset `paper` stands for on each env id
-    (a key ending in `*`: the ids it prefixes, the longest such key winning; `"*"`: every
-    other env)."""
+    """The preset a run naming none gets on each env id other than the paper's (a key ending
+    in `*`: the ids it prefixes, the longest such key winning; `"*"`: every other env);
+    `resolve_preset`. For an algorithm with no `paper` preset, also what `paper` stands for."""
 
 
 ALGORITHMS: dict[str, AlgorithmEntry] = {}
@@ -132,6 +135,17 @@ _BRAX_PPO_TEXT = (
 )
 
 
+# The zoo's choices off the paper's envs (benchmarks/zoo.md, scripts/sweeps/zoo-tune.toml, seeds
+# 1000 and up): an env's own preset where one won, the CartPole-tuned one on dense rewards,
+# the exploration one (`mountaincar`) where the preset that wins needs it.
+_A2C_HYBRID_ENV_PRESETS = {
+    "CartPole-v1": "tuned",
+    "Acrobot-v1": "tuned",
+    "Pendulum-v1": "tuned",
+    "MountainCarContinuous-v0": "mountaincar",
+}
+
+
 def register(entry: AlgorithmEntry) -> AlgorithmEntry:
     ALGORITHMS[entry.name] = entry
     return entry
@@ -143,12 +157,25 @@ register(
         description="episodic advantage actor-critic with Monte-Carlo returns (paper 2.1)",
         config_cls=A2CConfig,
         build=A2C,
-        presets={"paper": {}, "tuned": {"critic_lr": 0.03}, "pendulum": _PENDULUM_A2C},
+        presets={
+            "paper": {},
+            "tuned": {"critic_lr": 0.03},
+            "pendulum": _PENDULUM_A2C,
+            "acrobot": {"actor_lr": 0.003, "normalize_advantages": True},
+        },
         preset_descriptions={
             "paper": "critic 10 ReLU units, gamma 0.99, Adam 0.01, 1 episode/update",
             "tuned": "critic Adam 0.03 (scripts/sweeps/a2c.md)",
             "pendulum": _PENDULUM_A2C_TEXT,
+            "acrobot": "Acrobot-v1: actor Adam 0.003, normalised advantages (zoo-tune.toml)",
         },
+        env_presets={
+            "CartPole-v1": "tuned",
+            "Acrobot-v1": "acrobot",
+            "Pendulum-v1": "pendulum",
+            "MountainCarContinuous-v0": "paper",
+        },
+        env_budgets={"Pendulum-v1": 5000},
         default_max_episodes=1000,
     )
 )
@@ -161,13 +188,17 @@ register(
         presets={"cleanrl": {}, "pendulum": _PENDULUM_PPO, "brax": _BRAX_PPO},
         preset_descriptions={
             "cleanrl": "4 envs x 128 steps, 4 epochs x 4 minibatches, Adam 2.5e-4 annealed, "
-            "clip 0.2, GAE 0.95, 64x64 tanh (CleanRL ppo.py); the default but on Pendulum-v1, "
-            "brax/",
-            "pendulum": f"{_PENDULUM_PPO_TEXT}; the default there",
+            "clip 0.2, GAE 0.95, 64x64 tanh (CleanRL ppo.py)",
+            "pendulum": f"{_PENDULUM_PPO_TEXT}; the default there and on MountainCarContinuous-v0",
             "brax": f"{_BRAX_PPO_TEXT}; the default there",
         },
         # The paper has no PPO: a run that names no preset gets its env's.
-        env_presets={"Pendulum-v1": "pendulum", "brax/*": "brax", "*": "cleanrl"},
+        env_presets={
+            "Pendulum-v1": "pendulum",
+            "MountainCarContinuous-v0": "pendulum",
+            "brax/*": "brax",
+            "*": "cleanrl",
+        },
         # About 1000 iterations (512k steps, CleanRL's 500k) on CartPole-v1, where an
         # iteration counts as max(1, 512 // horizon) = 1 episode in the runner's budget.
         default_max_episodes=1000,
@@ -191,6 +222,12 @@ register(
             "mountaincar": f"sparse rewards: {_EXPLORE_ES_TEXT}",
         },
         default_max_episodes=5000,
+        env_presets={
+            "CartPole-v1": "mountaincar",
+            "Acrobot-v1": "mountaincar",
+            "Pendulum-v1": "tuned",
+            "MountainCarContinuous-v0": "mountaincar",
+        },
         generational=True,
     )
 )
@@ -210,6 +247,12 @@ register(
             "tuned": "population 20, std 0.3 (scripts/sweeps/es-best.md)",
         },
         default_max_episodes=5000,
+        env_presets={
+            "CartPole-v1": "tuned",
+            "Acrobot-v1": "tuned",
+            "Pendulum-v1": "tuned",
+            "MountainCarContinuous-v0": "tuned",
+        },
         generational=True,
     )
 )
@@ -231,6 +274,7 @@ register(
             "mountaincar": f"sparse rewards: ES {_EXPLORE_ES_TEXT}; A2C actor lr 0.001",
         },
         default_max_episodes=10000,
+        env_presets=_A2C_HYBRID_ENV_PRESETS,
         generational=True,
     )
 )
@@ -266,6 +310,7 @@ register(
             "start states",
         },
         default_max_episodes=5000,
+        env_presets=_A2C_HYBRID_ENV_PRESETS,
         generational=True,
     )
 )
@@ -345,14 +390,16 @@ register(
         build=Composition(EvolutionaryHybrid, PPO),
         presets={
             "cleanrl": _EPPO_POPULATION,
-            "pendulum": {**_PENDULUM_PPO, **_EPPO_POPULATION},
+            # 4 learners: 8 solved 25% of the held-out seeds (scripts/sweeps/zoo-tune.toml)
+            "pendulum": {**_PENDULUM_PPO, **_EPPO_POPULATION, "population_size": 4},
             "mountaincar": _EPPO_MOUNTAINCAR,
             "brax": {**_BRAX_PPO, **_EPPO_POPULATION},
         },
         preset_descriptions={
             "cleanrl": f"{_EPPO_POPULATION_TEXT}; PPO cleanrl; the default but on Pendulum-v1, "
             "MountainCarContinuous-v0, brax/",
-            "pendulum": f"{_EPPO_POPULATION_TEXT}; PPO {_PENDULUM_PPO_TEXT}; the default there",
+            "pendulum": f"{_EPPO_POPULATION_TEXT.replace('8', '4', 1)}; PPO "
+            f"{_PENDULUM_PPO_TEXT}; the default there",
             "mountaincar": f"{_EPPO_MOUNTAINCAR_TEXT}; the default on MountainCarContinuous-v0",
             "brax": f"{_EPPO_POPULATION_TEXT}; PPO {_BRAX_PPO_TEXT}; the default there",
         },
@@ -407,24 +454,47 @@ def get_entry(algo: str) -> AlgorithmEntry:
     return ALGORITHMS[algo]
 
 
+DEFAULT_PRESET = "default"
+"""The preset a run that names none gets (`resolve_preset`)."""
+PAPER_ENVS = ("CartPole-v0", "MountainCar-v0")
+"""The paper's environments, where an algorithm's `paper` preset is its default."""
+
+
 def resolve_preset(algo: str, preset: str, env_id: str | None = None) -> str:
-    """The preset a run of `algo` on `env_id` asking for `preset` gets: `preset` itself, but
-    `paper` for an algorithm the paper has no setting of (ppo) is its env's tuned preset."""
+    """The preset a run of `algo` on `env_id` asking for `preset` gets.
+
+    `default` (a run naming no preset) is `paper` on the paper's envs (`PAPER_ENVS`) and the
+    env's tuned preset elsewhere (`AlgorithmEntry.env_presets`, benchmarks/zoo.md), `paper`
+    where the algorithm has none for the env; `paper` for an algorithm the paper has no
+    setting of (ppo) is its env's preset; any other name is itself. A `gymnasium/ID` env
+    gets the presets of `ID`."""
     entry = get_entry(algo)
-    if preset != "paper" or preset in entry.presets or not entry.env_presets:
+    has_paper = "paper" in entry.presets
+    if preset not in (DEFAULT_PRESET, "paper") or (preset == "paper" and has_paper):
         return preset
-    env_id = env_id or ""
+    env_id = (env_id or "").removeprefix("gymnasium/")
+    if has_paper and env_id in PAPER_ENVS:
+        return "paper"
     if env_id in entry.env_presets:
         return entry.env_presets[env_id]
     prefixes = [
         key for key in entry.env_presets if key.endswith("*") and env_id.startswith(key[:-1])
     ]
-    return entry.env_presets[max(prefixes, key=len)]
+    if prefixes:
+        return entry.env_presets[max(prefixes, key=len)]
+    return "paper" if has_paper else next(iter(entry.presets))
+
+
+def default_max_episodes(algo: str, env_id: str | None = None) -> int:
+    """`algo`'s default episode budget on `env_id` (0: none, a step budget instead)."""
+    entry = get_entry(algo)
+    env_id = (env_id or "").removeprefix("gymnasium/")
+    return entry.env_budgets.get(env_id, entry.default_max_episodes)
 
 
 def build_config(
     algo: str,
-    preset: str = "paper",
+    preset: str = DEFAULT_PRESET,
     overrides: dict[str, Any] | None = None,
     env_id: str | None = None,
 ) -> Any:

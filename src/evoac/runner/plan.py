@@ -30,7 +30,9 @@ class RunConfig:
     algo: str = option("a2c", "algorithm name")
     env_id: str = option("CartPole-v0", "environment id")
     preset: str = option(
-        "paper", "named configuration of the algorithm (ppo, with no paper preset: its env's)"
+        "default",
+        "named configuration of the algorithm (default: the paper's on CartPole-v0 and "
+        "MountainCar-v0, the env's tuned one elsewhere: benchmarks/zoo.md)",
     )
     seed: int = option(0, "first seed of a count of seeds (the seeds are seed, seed+1, ...)", low=0)
     num_seeds: int = option(10, "number of seeds trained at once", low=1)

@@ -45,7 +45,7 @@ SPEC_KEYS = (
 )
 """A spec's own keys; the others are `RunConfig` fields (`RUN_KEYS`)."""
 TOP_LEVEL_ONLY = ("rank_by", "batch", "study")
-DEFAULTS = {"env": ["CartPole-v0"], "preset": ["paper"], "grid": {}, "set": {}, "sample": 0}
+DEFAULTS = {"env": ["CartPole-v0"], "preset": ["default"], "grid": {}, "set": {}, "sample": 0}
 FORMAT = "evoac-sweep/1"
 
 
@@ -311,16 +311,17 @@ def expand(spec: Mapping[str, Any]) -> list[Trial]:
     fields, values, seeds) as `evoac train` would: one-line `EvoacError`s, nothing run."""
     from evoac.config import FieldError
     from evoac.envs import get_env_spec
-    from evoac.registry import get_entry
+    from evoac.registry import get_entry, resolve_preset
     from evoac.runner import Trainer
 
     trials: list[Trial] = []
     for study in studies(spec):
         run = {k: study[k] for k in run_keys() if k in study}
         blocks = _seed_blocks(study)
-        for algo, env, preset in itertools.product(study["algo"], study["env"], study["preset"]):
+        for algo, env, asked in itertools.product(study["algo"], study["env"], study["preset"]):
             get_entry(algo)
             get_env_spec(env)
+            preset = resolve_preset(algo, asked, env)  # names and tables show the real one
             for point in _points(study, algo):
                 for block in blocks:
                     label = f"s{block[0]}-{block[-1]}" if len(blocks) > 1 else ""
