@@ -134,6 +134,31 @@ def test_ray_retries_a_killed_worker_and_the_trial_resumes_from_its_checkpoint(s
     assert per_seed(out) == per_seed(serial)
 
 
+def test_a_killed_sweeps_local_workers_end_with_it(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "killed"
+    argv = ["--algo", "a2c", "--seeds", "2", "--max-episodes", "100000", "--eval-every", "10"]
+    argv += ["--grid", "actor_lr=0.01,0.03", "--workers", "2", "--out", str(out)]
+    parent = subprocess.Popen([sys.executable, "-m", "evoac", "sweep", *argv])
+    try:
+        worker, deadline = None, time.monotonic() + 120
+        while worker is None and time.monotonic() < deadline and parent.poll() is None:
+            for run_dir in (out / "trials").glob("*") if (out / "trials").is_dir() else []:
+                worker = lock_holder(run_dir) or worker
+            time.sleep(0.05)
+        assert worker is not None and worker != parent.pid, "no worker started a trial"
+        parent.terminate()  # only the sweep's own process, as `kill PID` sends it
+        parent.wait(30)
+        deadline = time.monotonic() + 10
+        while Path(f"/proc/{worker}").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not Path(f"/proc/{worker}").exists(), "the worker trains on without its sweep"
+    finally:
+        parent.kill()
+
+
 def test_resume_finishes_an_interrupted_sweep_and_a_finished_one_is_left_alone(serial, tmp_path):
     out = tmp_path / "copy"
     shutil.copytree(serial, out)

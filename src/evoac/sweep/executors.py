@@ -85,19 +85,20 @@ def worker_devices(workers: int) -> int:
     return max(1, len(os.sched_getaffinity(0)) // workers)
 
 
-def _start_worker(devices: int) -> None:
+def _start_worker(devices: int, sweep_pid: int) -> None:
     """A local worker's start, before its JAX: as many CPU devices and OpenMP threads as its
     share of the cores. Not pinned to cores: on a shared machine, pinned workers measured
     slower (benchmarks/sweep_workers.py)."""
     os.environ["OMP_NUM_THREADS"] = str(devices)
     configure_jax(cpu_devices=devices)
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
+    threading.Thread(target=_exit_with_sweep, args=(sweep_pid,), daemon=True).start()
 
 
-def _exit_with_parent(parent: int) -> None:
+def _exit_with_sweep(sweep_pid: int) -> None:
     """End this worker once the sweep that spawned it is gone (a `kill` of the sweep reaches
-    only its own process): its trial resumes from its checkpoint with `--resume`."""
-    while os.getppid() == parent:
+    only its own process; it may be gone before this worker started): its trial resumes from
+    its checkpoint with `--resume`."""
+    while os.getppid() == sweep_pid:
         time.sleep(1.0)
     os._exit(1)
 
@@ -126,7 +127,7 @@ def run_local(
         workers,
         mp_context=context,
         initializer=_start_worker,
-        initargs=(worker_devices(workers),),
+        initargs=(worker_devices(workers), os.getpid()),
     ) as pool:
         futures = {pool.submit(run_group, group, sweep_dir): group for group in groups}
         try:
