@@ -1,0 +1,184 @@
+"""benchmarks/zoo.md from the zoo's sweep (seeds 0-99) and the tuning sweeps (seeds 1000+).
+
+    evoac sweep scripts/sweeps/zoo-tune.toml --out runs/zoo-tune --workers 2
+    evoac sweep scripts/sweeps/zoo.toml --out runs/zoo --workers 2
+    python benchmarks/zoo.py runs/zoo --tuning runs/zoo-tune --out benchmarks/zoo.md
+
+Reads only the sweeps' sweep.csv files (`evoac sweep` writes them). A cell is one algorithm on
+one env under the preset the zoo gives it; it "can" solve the env when its tuned preset solves
+at least `TARGET` of the seeds; below that, the table names the best rate any tuning trial of
+that algorithm and env reached on the held-out seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+TARGET = 0.8
+ENVS = (
+    "CartPole-v0",
+    "CartPole-v1",
+    "Acrobot-v1",
+    "MountainCar-v0",
+    "Pendulum-v1",
+    "MountainCarContinuous-v0",
+)
+ALGOS = ("a2c", "ppo", "es", "es-best", "vanilla-ea2c", "ea2c", "vanilla-eppo", "eppo")
+
+
+def read_rows(sweep_dir: Path) -> list[dict]:
+    with (sweep_dir / "sweep.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def number(text: str) -> float:
+    return float(text) if text not in ("", None) else math.nan
+
+
+def pct(row: dict, key: str = "solved_rate") -> str:
+    lo, hi = number(row[f"{key}_ci95_lo"]), number(row[f"{key}_ci95_hi"])
+    return f"{number(row[key]):.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def km(row: dict, unit: str) -> str:
+    """KM median to solved in `unit` with its CI; `-` where fewer than half the seeds solved
+    (the median is not reached), an open bound where the CI's is not."""
+    median = number(row[f"solved_{unit}_km_median"])
+    if math.isnan(median):
+        return "-"
+    lo, hi = (number(row[f"solved_{unit}_km_ci95_{end}"]) for end in ("lo", "hi"))
+    show = lambda x: "?" if math.isnan(x) else f"{x:,.0f}"  # noqa: E731
+    return f"{median:,.0f} [{show(lo)}, {show(hi)}]"
+
+
+def budget(row: dict) -> str:
+    """The trial's default budget: its algorithm's steps (E-PPO's), else its episodes (ppo's
+    count an iteration as max(1, rollout steps // horizon) episodes, the runner's rule)."""
+    from evoac.registry import default_max_episodes, get_entry
+
+    if not default_max_episodes(row["algo"], row["env"]):
+        return f"{get_entry(row['algo']).default_max_steps:,} steps"
+    return f"{number(row['budget_episodes']):,.0f} episodes"
+
+
+def best_tuning(rows: list[dict]) -> dict[tuple[str, str], dict]:
+    """Per (algorithm, env), the row of the highest solved rate (the first of equals)."""
+    best: dict[tuple[str, str], dict] = {}
+    for row in rows:
+        key = (row["algo"], row["env"])
+        if key not in best or number(row["solved_rate"]) > number(best[key]["solved_rate"]):
+            best[key] = row
+    return best
+
+
+def zoo_markdown(rows: list[dict], tuning: list[dict], commands: str) -> str:
+    cells = best_tuning(rows)  # a cell with several presets shows its best one
+    tuned = best_tuning(tuning)
+    envs = [env for env in ENVS if any(env == e for _, e in cells)]
+    algos = [a for a in ALGOS if any(a == x for x, _ in cells)]
+    lines = [
+        "# The zoo: each algorithm's preset on each environment",
+        "",
+        "Generated (every figure below comes from these commands):",
+        "",
+        *[f"    {line}" for line in commands.strip().splitlines()],
+        "",
+        "Presets were chosen on held-out seeds (1000 and up, `scripts/sweeps/zoo-tune.toml`); "
+        "every figure here is on seeds 0-99 (vanilla-eppo and eppo: 0-19, a PPO population "
+        "of 500k steps costing minutes a seed on a CPU; the `seeds` column), each cell one "
+        "compiled multi-seed run under the algorithm's default budget on the env. "
+        "A seed is solved when a greedy evaluation (100 episodes) "
+        "averages the env's solve score (`evoac list`), and on MountainCar-v0 500 fresh "
+        "episodes confirm it. Rates are Wilson 95% CIs; medians are Kaplan-Meier medians of "
+        "training episodes (or env steps) to solved, seeds that never solve censored at their "
+        "budget, with 95% CIs (`?`: the bound is not reached); `-`: fewer than half solved. "
+        "ppo's episode budget counts an iteration as max(1, rollout steps // horizon) "
+        "episodes. "
+        f"A cell below {TARGET:.0%} is one where this algorithm cannot here: its note gives "
+        "the best rate any tuning trial reached.",
+        "",
+        "`evoac train ALGO --env ID` with no `--preset` trains with the preset named here, "
+        "but on the paper's envs (CartPole-v0, MountainCar-v0), where the paper's preset "
+        "stays the default.",
+        "",
+        "Brax envs are not in the zoo: only `brax/inverted_pendulum` has a solve score, and 100 "
+        "seeds of a Brax run exceed this CPU (a program compiles for 1.5-3 minutes, and 5 seeds "
+        "x 1M steps of hopper train for about 10). There, `ppo`, `vanilla-eppo` and `eppo` take "
+        'their `brax` presets (README, "Brax environments": `ppo` and `eppo` solved 10 of 10 '
+        "seeds of brax/inverted_pendulum within 1M steps); the other algorithms their `paper` "
+        "ones, untuned.",
+        "",
+        "## Solved rate, seeds 0-99",
+        "",
+        "| algorithm | " + " | ".join(envs) + " |",
+        "|---|" + "---:|" * len(envs),
+    ]
+    for algo in algos:
+        shown = []
+        for env in envs:
+            row = cells.get((algo, env))
+            shown.append(f"{number(row['solved_rate']):.0%} ({row['preset']})" if row else "")
+        lines.append(f"| {algo} | " + " | ".join(shown) + " |")
+    lines += [
+        "",
+        "## Every cell",
+        "",
+        "| env | algorithm | preset | seeds | budget | solved [95% CI] "
+        "| median episodes to solved [95% CI] | median steps to solved [95% CI] | note |",
+        "|---|---|---|---:|---|---:|---:|---:|---|",
+    ]
+    for env in envs:
+        for row in sorted(
+            (row for row in rows if row["env"] == env), key=lambda row: algos.index(row["algo"])
+        ):
+            algo = row["algo"]
+            note = ""
+            if number(row["solved_rate"]) < TARGET:
+                found = tuned.get((algo, env))
+                note = (
+                    f"cannot here; best in tuning {number(found['solved_rate']):.0%} "
+                    f"({found['preset']}, {found['num_seeds']} seeds)"
+                    if found
+                    else "cannot here; not tuned"
+                )
+            lines.append(
+                f"| {env} | {algo} | {row['preset']} | {row['num_seeds']} | {budget(row)} "
+                f"| {pct(row)} | {km(row, 'episodes')} | {km(row, 'steps')} | {note} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "zoo", type=Path, nargs="+", help="the zoo's sweep directories (later cells win)"
+    )
+    parser.add_argument("--tuning", type=Path, action="append", default=[], help="repeatable")
+    parser.add_argument("--out", type=Path, help="write here (default: print)")
+    opts = parser.parse_args()
+    tuning = [row for sweep in opts.tuning for row in read_rows(sweep)]
+    commands = "\n".join(
+        [
+            *(
+                f"evoac sweep scripts/sweeps/zoo-tune.toml --out {t} --workers 2"
+                for t in opts.tuning[:1]
+            ),
+            *(f"evoac sweep scripts/sweeps/zoo.toml --out {z} --workers 2" for z in opts.zoo[:1]),
+            "python benchmarks/zoo.py "
+            + " ".join([*map(str, opts.zoo), *(f"--tuning {t}" for t in opts.tuning)])
+            + (f" --out {opts.out}" if opts.out else ""),
+        ]
+    )
+    rows = [row for sweep in opts.zoo for row in read_rows(sweep)]
+    text = zoo_markdown(rows, tuning, commands)
+    if opts.out:
+        opts.out.write_text(text)
+    else:
+        print(text, end="")
+
+
+if __name__ == "__main__":
+    main()
