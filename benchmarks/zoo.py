@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 from pathlib import Path
 
 TARGET = 0.8
@@ -159,6 +160,10 @@ def main() -> None:
     parser.add_argument("--tuning", type=Path, action="append", default=[], help="repeatable")
     parser.add_argument("--out", type=Path, help="write here (default: print)")
     opts = parser.parse_args()
+    for sweep in [*opts.zoo, *opts.tuning]:
+        if not (sweep / "sweep.csv").is_file():
+            print(f"zoo.py: {sweep} holds no sweep.csv (evoac sweep writes one)", file=sys.stderr)
+            sys.exit(2)
     tuning = [row for sweep in opts.tuning for row in read_rows(sweep)]
     commands = "\n".join(
         [

@@ -213,7 +213,7 @@ def test_policy_acts_as_load_policy_does(in_memory, tmp_path):
         ({"gamma": "abc"}, "gamma='abc' is not a valid float"),
         ({"seeds": 0}, "seeds=0 is out of range; expected >= 1"),
         ({"eval_episodes": 0}, "eval_episodes=0 is out of range; expected >= 1"),
-        ({"preset": "fast"}, "unknown preset 'fast' for a2c; valid presets: paper"),
+        ({"preset": "fast"}, "unknown preset 'fast' for a2c; valid presets: default"),
         ({"num_seeds": 3}, "num_seeds= is not a setting of train; use seeds="),
         ({"algo": "es", "max_episodes": 10}, "max_episodes=10 is below one iteration of es"),
         ({"max_episodes": 0}, "no training budget"),
@@ -230,7 +230,7 @@ def test_bad_settings_raise_the_clis_one_line_errors_and_write_nothing(kwargs, m
 def test_cli_gives_the_same_messages(capsys):
     for argv, message in (
         (["--set", "gama=0.9"], "--set gama=0.9 is not a field of A2CConfig; valid fields: "),
-        (["--preset", "fast"], "unknown preset 'fast' for a2c; valid presets: paper"),
+        (["--preset", "fast"], "unknown preset 'fast' for a2c; valid presets: default"),
         (["--env", "Pong-v9"], "unknown environment 'Pong-v9'; valid ids: CartPole-v0"),
     ):
         with pytest.raises(SystemExit) as info:

@@ -28,7 +28,8 @@ def test_every_preset_builds_a_valid_config(name):
 def test_unknown_names_give_one_line_errors_that_list_the_valid_ones():
     with pytest.raises(EvoacError, match="unknown algorithm 'nope'; valid algorithms: a2c"):
         get_entry("nope")
-    with pytest.raises(EvoacError, match="unknown preset 'nope' for es; valid presets: paper"):
+    valid = r"valid presets: default \(the env's\), paper"
+    with pytest.raises(EvoacError, match=f"unknown preset 'nope' for es; {valid}"):
         build_config("es", "nope")
 
 

@@ -504,7 +504,8 @@ def build_config(
     preset = resolve_preset(algo, preset, env_id)
     if preset not in entry.presets:
         raise EvoacError(
-            f"unknown preset {preset!r} for {algo}; valid presets: {', '.join(entry.presets)}"
+            f"unknown preset {preset!r} for {algo}; valid presets: {DEFAULT_PRESET} (the env's), "
+            f"{', '.join(entry.presets)}"
         )
     config = apply_overrides(entry.config_cls(), entry.presets[preset])
     return validate(apply_overrides(config, overrides or {}))
