@@ -24,7 +24,11 @@ def test_the_suite_states_its_seeds_budgets_and_environments():
     assert SUITES["eppo"] is EPPO and EPPO.algorithms == ("ppo", "vanilla-eppo", "eppo")
     assert [env.env_id for env in EPPO.envs] == [MCC, "brax/inverted_pendulum", "brax/hopper"]
     assert all(env.num_seeds >= 3 and env.max_steps >= 100_000 for env in EPPO.envs)
-    assert EPPO.envs[0].presets == {"vanilla-eppo": "mountaincar", "eppo": "mountaincar"}
+    assert EPPO.envs[0].presets == {
+        "ppo": "cleanrl",
+        "vanilla-eppo": "mountaincar",
+        "eppo": "mountaincar",
+    }
 
 
 def test_every_algorithm_trains_the_same_seeds_for_the_same_env_steps(small_suite):

@@ -482,7 +482,7 @@ def resolve_preset(algo: str, preset: str, env_id: str | None = None) -> str:
     ]
     if prefixes:
         return entry.env_presets[max(prefixes, key=len)]
-    return "paper" if has_paper else next(iter(entry.presets))
+    return "paper" if has_paper or not entry.presets else next(iter(entry.presets))
 
 
 def default_max_episodes(algo: str, env_id: str | None = None) -> int:

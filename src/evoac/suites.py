@@ -68,7 +68,8 @@ EPPO = Suite(
             "MountainCarContinuous-v0",
             num_seeds=10,
             max_steps=300_000,
-            presets={"vanilla-eppo": "mountaincar", "eppo": "mountaincar"},
+            # PPO as CleanRL sets it up, which the hybrids' exploration is measured against.
+            presets={"ppo": "cleanrl", "vanilla-eppo": "mountaincar", "eppo": "mountaincar"},
         ),
         # Sized for 2-3 minutes per algorithm (compiling 15-50 s a Brax program on CPU), by
         # estimate: not yet measured in this tree, which lacks the Brax environments.

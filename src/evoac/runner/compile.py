@@ -143,7 +143,8 @@ class Trainer(Program):
         one's compiled programs in the process (None if a config field is unhashable)."""
         if isinstance(getattr(self.env, "pool", None), HostEnvPool):
             return None  # its program calls this env's own envs, which the run closes at its end
-        key = (type(self), self.run, self.algo_config)
+        # The preset is only a name: the config holds what it set.
+        key = (type(self), dataclasses.replace(self.run, preset=""), self.algo_config)
         try:
             hash(key)
         except TypeError:
