@@ -26,6 +26,7 @@ ENVS = (
     "MountainCar-v0",
     "Pendulum-v1",
     "MountainCarContinuous-v0",
+    "brax/inverted_pendulum",
 )
 ALGOS = ("a2c", "ppo", "es", "es-best", "vanilla-ea2c", "ea2c", "vanilla-eppo", "eppo")
 
@@ -105,14 +106,14 @@ def zoo_markdown(rows: list[dict], tuning: list[dict], commands: str) -> str:
         "but on the paper's envs (CartPole-v0, MountainCar-v0), where the paper's preset "
         "stays the default.",
         "",
-        "Brax envs are not in the zoo: only `brax/inverted_pendulum` has a solve score, and 100 "
-        "seeds of a Brax run exceed this CPU (a program compiles for 1.5-3 minutes, and 5 seeds "
-        "x 1M steps of hopper train for about 10). There, `ppo`, `vanilla-eppo` and `eppo` take "
-        'their `brax` presets (README, "Brax environments": `ppo` and `eppo` solved 10 of 10 '
-        "seeds of brax/inverted_pendulum within 1M steps); the other algorithms their `paper` "
-        "ones, untuned.",
+        "Of the Brax envs only `brax/inverted_pendulum` has a solve score; its cells are the "
+        "PPO-based algorithms under their `brax` presets on seeds 0-19 (vanilla-eppo 0-9), "
+        "from `scripts/sweeps/zoo-brax.toml`, as a Brax program compiles for 1-3 minutes and "
+        "steps at 3k-15k env steps/s on this CPU. The other algorithms (their `paper` presets "
+        'there, untuned) and the other Brax envs (returns only: README, "Brax '
+        'environments") are not in the zoo.',
         "",
-        "## Solved rate, seeds 0-99",
+        "## Solved rate",
         "",
         "| algorithm | " + " | ".join(envs) + " |",
         "|---|" + "---:|" * len(envs),
@@ -121,7 +122,9 @@ def zoo_markdown(rows: list[dict], tuning: list[dict], commands: str) -> str:
         shown = []
         for env in envs:
             row = cells.get((algo, env))
-            shown.append(f"{number(row['solved_rate']):.0%} ({row['preset']})" if row else "")
+            shown.append(
+                f"{number(row['solved_rate']):.0%} ({row['preset']})" if row else "not run"
+            )
         lines.append(f"| {algo} | " + " | ".join(shown) + " |")
     lines += [
         "",
@@ -172,6 +175,10 @@ def main() -> None:
                 for t in opts.tuning[:1]
             ),
             *(f"evoac sweep scripts/sweeps/zoo.toml --out {z} --workers 2" for z in opts.zoo[:1]),
+            *(
+                f"evoac sweep scripts/sweeps/zoo-brax.toml --out {z} --workers 2"
+                for z in opts.zoo[1:2]
+            ),
             "python benchmarks/zoo.py "
             + " ".join([*map(str, opts.zoo), *(f"--tuning {t}" for t in opts.tuning)])
             + (f" --out {opts.out}" if opts.out else ""),
