@@ -66,7 +66,7 @@ def budget(row: dict) -> str:
     return f"{number(row['budget_episodes']):,.0f} episodes"
 
 
-def best_tuning(rows: list[dict]) -> dict[tuple[str, str], dict]:
+def best_rows(rows: list[dict]) -> dict[tuple[str, str], dict]:
     """Per (algorithm, env), the row of the highest solved rate (the first of equals)."""
     best: dict[tuple[str, str], dict] = {}
     for row in rows:
@@ -77,8 +77,8 @@ def best_tuning(rows: list[dict]) -> dict[tuple[str, str], dict]:
 
 
 def zoo_markdown(rows: list[dict], tuning: list[dict], commands: str) -> str:
-    cells = best_tuning(rows)  # a cell with several presets shows its best one
-    tuned = best_tuning(tuning)
+    cells = best_rows(rows)  # a cell with several presets shows its best one
+    tuned = best_rows(tuning)
     envs = [env for env in ENVS if any(env == e for _, e in cells)]
     algos = [a for a in ALGOS if any(a == x for x, _ in cells)]
     lines = [
@@ -158,7 +158,7 @@ def zoo_markdown(rows: list[dict], tuning: list[dict], commands: str) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "zoo", type=Path, nargs="+", help="the zoo's sweep directories (later cells win)"
+        "zoo", type=Path, nargs="+", help="the zoo's sweep directories (a cell's best row is shown)"
     )
     parser.add_argument("--tuning", type=Path, action="append", default=[], help="repeatable")
     parser.add_argument("--out", type=Path, help="write here (default: print)")

@@ -142,8 +142,9 @@ def test_a_killed_sweeps_local_workers_end_with_it(tmp_path):
     argv = ["--algo", "a2c", "--seeds", "2", "--max-episodes", "100000", "--eval-every", "10"]
     argv += ["--grid", "actor_lr=0.01,0.03", "--workers", "2", "--out", str(out)]
     parent = subprocess.Popen([sys.executable, "-m", "evoac", "sweep", *argv])
+    worker = None
     try:
-        worker, deadline = None, time.monotonic() + 120
+        deadline = time.monotonic() + 120
         while worker is None and time.monotonic() < deadline and parent.poll() is None:
             for run_dir in (out / "trials").glob("*") if (out / "trials").is_dir() else []:
                 worker = lock_holder(run_dir) or worker
@@ -157,6 +158,8 @@ def test_a_killed_sweeps_local_workers_end_with_it(tmp_path):
         assert not Path(f"/proc/{worker}").exists(), "the worker trains on without its sweep"
     finally:
         parent.kill()
+        if worker is not None and Path(f"/proc/{worker}").exists():
+            os.kill(worker, signal.SIGKILL)  # a failed test leaves no orphan training
 
 
 def test_resume_finishes_an_interrupted_sweep_and_a_finished_one_is_left_alone(serial, tmp_path):

@@ -319,7 +319,13 @@ register(
 # E-PPO: the learner's settings are ppo's on each env (CleanRL's, or Pendulum's tuned ones), the
 # population a small one, as every member costs a PPO rollout of 512 steps per update.
 _EPPO_POPULATION = {"population_size": 8, "noise_std": 0.05, "ppo_updates": 2}
-_EPPO_POPULATION_TEXT = "8 PPO learners x 2 rollouts, best by mean return, noise std 0.05 on actors"
+
+
+def _eppo_population_text(learners: int) -> str:
+    return f"{learners} PPO learners x 2 rollouts, best by mean return, noise std 0.05 on actors"
+
+
+_EPPO_POPULATION_TEXT = _eppo_population_text(8)
 # MountainCarContinuous-v0 (scripts/sweeps/eppo-mountaincar.md): the A2C hybrids' exploration
 # (obs_norm, novelty of the final observation, greedy selection episodes on common start states)
 # over PPO; parameter noise finds the flag, PPO's sampled actions alone seldom do.
@@ -398,8 +404,7 @@ register(
         preset_descriptions={
             "cleanrl": f"{_EPPO_POPULATION_TEXT}; PPO cleanrl; the default but on Pendulum-v1, "
             "MountainCarContinuous-v0, brax/",
-            "pendulum": f"{_EPPO_POPULATION_TEXT.replace('8', '4', 1)}; PPO "
-            f"{_PENDULUM_PPO_TEXT}; the default there",
+            "pendulum": f"{_eppo_population_text(4)}; PPO {_PENDULUM_PPO_TEXT}; the default there",
             "mountaincar": f"{_EPPO_MOUNTAINCAR_TEXT}; the default on MountainCarContinuous-v0",
             "brax": f"{_EPPO_POPULATION_TEXT}; PPO {_BRAX_PPO_TEXT}; the default there",
         },
@@ -472,7 +477,7 @@ def resolve_preset(algo: str, preset: str, env_id: str | None = None) -> str:
     has_paper = "paper" in entry.presets
     if preset not in (DEFAULT_PRESET, "paper") or (preset == "paper" and has_paper):
         return preset
-    env_id = (env_id or "").removeprefix("gymnasium/")
+    env_id = _task_id(env_id)
     if has_paper and env_id in PAPER_ENVS:
         return "paper"
     if env_id in entry.env_presets:
@@ -488,8 +493,12 @@ def resolve_preset(algo: str, preset: str, env_id: str | None = None) -> str:
 def default_max_episodes(algo: str, env_id: str | None = None) -> int:
     """`algo`'s default episode budget on `env_id` (0: none, a step budget instead)."""
     entry = get_entry(algo)
-    env_id = (env_id or "").removeprefix("gymnasium/")
-    return entry.env_budgets.get(env_id, entry.default_max_episodes)
+    return entry.env_budgets.get(_task_id(env_id), entry.default_max_episodes)
+
+
+def _task_id(env_id: str | None) -> str:
+    """The id the zoo's tables know `env_id` by: a `gymnasium/ID` env is the task `ID`."""
+    return (env_id or "").removeprefix("gymnasium/")
 
 
 def build_config(
