@@ -32,7 +32,7 @@ evoac.configure_jax()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from evoac.registry import build_config, get_entry  # noqa: E402
+from evoac.registry import build_config, default_budget  # noqa: E402
 from evoac.runner import RunConfig, Trainer, rundir, train  # noqa: E402
 from evoac.runner.loggers import LogSettings, RunLogger  # noqa: E402
 from evoac.runner.program import reported_metrics  # noqa: E402
@@ -88,7 +88,7 @@ def main() -> None:
         "--no-early-stop", action="store_true", help="every seed trains its whole budget"
     )
     args = parser.parse_args()
-    budget = args.max_episodes or get_entry(args.algo).default_max_episodes
+    budget = args.max_episodes or default_budget(args.algo, "paper")[0]
     run = RunConfig(
         algo=args.algo,
         env_id=args.env,

@@ -426,7 +426,7 @@ def main() -> None:
 
     import tempfile
 
-    from evoac.registry import ALGORITHMS
+    from evoac.registry import ALGORITHMS, default_budget
 
     global CACHE_DIR
     cache = tempfile.TemporaryDirectory(prefix="evoac-bench-cache-")
@@ -436,7 +436,7 @@ def main() -> None:
         int(s) for s in (opts.seeds or ("1,10,100" if opts.quick else "1,10,100,1000")).split(",")
     ]
     budgets = {
-        a: (QUICK_BUDGETS.get(a, 1000) if opts.quick else ALGORITHMS[a].default_max_episodes)
+        a: (QUICK_BUDGETS.get(a, 1000) if opts.quick else default_budget(a, "paper")[0])
         for a in algos
     }
     sb3_steps = 3000 if opts.quick else 20000

@@ -59,10 +59,11 @@ def km(row: dict, unit: str) -> str:
 def budget(row: dict) -> str:
     """The trial's default budget: its algorithm's steps (E-PPO's), else its episodes (ppo's
     count an iteration as max(1, rollout steps // horizon) episodes, the runner's rule)."""
-    from evoac.registry import default_max_episodes, get_entry
+    from evoac.registry import default_budget
 
-    if not default_max_episodes(row["algo"], row["env"]):
-        return f"{get_entry(row['algo']).default_max_steps:,} steps"
+    episodes, steps = default_budget(row["algo"], row["preset"], row["env"])
+    if not episodes:
+        return f"{steps:,} steps"
     return f"{number(row['budget_episodes']):,.0f} episodes"
 
 

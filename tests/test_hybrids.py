@@ -21,7 +21,7 @@ from evoac.hybrids import (
     VanillaHybrid,
     project,
 )
-from evoac.registry import build_config, get_entry
+from evoac.registry import build_config, default_budget, get_entry
 from evoac.runner import RunConfig, train
 
 
@@ -349,7 +349,7 @@ def learn(algo: str, seeds: int, **overrides) -> dict:
     run = RunConfig(
         algo=algo,
         num_seeds=seeds,
-        max_episodes=get_entry(algo).default_max_episodes,
+        max_episodes=default_budget(algo, "paper")[0],
         eval_every=500,
     )
     return train(run, config, progress=False)["aggregate"]

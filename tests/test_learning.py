@@ -2,14 +2,14 @@
 
 import pytest
 
-from evoac.registry import get_entry
+from evoac.registry import default_budget
 from evoac.runner import RunConfig, train
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", ["a2c", "es", "es-best"])
 def test_first_hit_in_90_percent_of_16_seeds(algo):
-    budget = get_entry(algo).default_max_episodes
+    budget = default_budget(algo, "paper")[0]
     summary = train(RunConfig(algo=algo, num_seeds=16, max_episodes=budget), progress=False)
     hits = [p["first_hit_episodes"] for p in summary["per_seed"]]
     assert sum(h is not None for h in hits) >= 0.9 * 16, hits

@@ -17,12 +17,14 @@ from evoac.registry import (
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_every_preset_builds_a_valid_config(name):
     entry = get_entry(name)
-    # An algorithm without the paper's setting names a preset of its own for every env.
-    assert "paper" in entry.presets or set(entry.env_presets.values()) <= set(entry.presets)
-    assert "paper" in entry.presets or "*" in entry.env_presets
-    for preset in entry.presets:
-        config = build_config(name, preset)
-        assert isinstance(config, entry.config_cls) and validate(config) is config
+    # Every env's default is a preset the algorithm has; every entry names its source.
+    assert set(entry.book.defaults.values()) <= set(entry.presets) and "*" in entry.book.defaults
+    for preset, by_env in entry.presets.items():
+        for env_key, preset_entry in by_env.items():
+            env_id = None if env_key == "*" else env_key.rstrip("*") + ("x" * env_key.endswith("*"))
+            config = build_config(name, preset, env_id=env_id)
+            assert isinstance(config, entry.config_cls) and validate(config) is config
+            assert preset_entry.source and (preset_entry.max_episodes or preset_entry.max_steps)
 
 
 def test_unknown_names_give_one_line_errors_that_list_the_valid_ones():
@@ -53,23 +55,20 @@ def test_variants_follow_the_setting_that_makes_candidates_act_greedily():
 
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_a_run_naming_no_preset_gets_the_papers_on_its_envs_and_the_zoos_elsewhere(name):
-    from evoac.registry import DEFAULT_PRESET, PAPER_ENVS, default_max_episodes, resolve_preset
+    from evoac.registry import DEFAULT_PRESET, resolve_preset
 
     entry = get_entry(name)
-    for env_id in PAPER_ENVS:
+    defaults = entry.book.defaults
+    for env_id in ("CartPole-v0", "MountainCar-v0"):
         expected = "paper" if "paper" in entry.presets else resolve_preset(name, "paper", env_id)
         assert resolve_preset(name, DEFAULT_PRESET, env_id) == expected
     for env_id in ("CartPole-v1", "Acrobot-v1", "Pendulum-v1", "MountainCarContinuous-v0"):
         preset = resolve_preset(name, DEFAULT_PRESET, env_id)
-        zoo = entry.env_presets.get(env_id, entry.env_presets.get("*"))
-        assert preset == zoo and preset in entry.presets
+        assert preset == defaults.get(env_id, defaults["*"]) and preset in entry.presets
         assert resolve_preset(name, DEFAULT_PRESET, f"gymnasium/{env_id}") == preset
-        assert default_max_episodes(name, env_id) == entry.env_budgets.get(
-            env_id, entry.default_max_episodes
-        )
     # Named presets are kept; an env the zoo does not know gets the paper's (or the "*" one).
     assert resolve_preset(name, "tuned", "Acrobot-v1") == "tuned"
-    fallback = "paper" if "paper" in entry.presets else entry.env_presets["*"]
+    fallback = "paper" if "paper" in entry.presets else defaults["*"]
     assert resolve_preset(name, DEFAULT_PRESET, "my_envs:make") == fallback
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from evoac.config import FieldError, validate
 from evoac.envs import EvoacError
 from evoac.policy import PARAMS_FILE, Policy, TrainedRun, trained_run
-from evoac.registry import build_config, default_max_episodes, get_entry, resolve_preset
+from evoac.registry import build_config, default_budget, get_entry, resolve_preset
 from evoac.runner import (
     RUN_FILES,
     RunConfig,
@@ -158,21 +158,20 @@ def configure(
     """`(RunConfig, algorithm config)` of `algo` from `RunConfig` fields and the algorithm's
     field overrides (strings are parsed, as `--set` gives them), both validated.
 
-    `max_episodes` None (or missing) is the algorithm's default budget (its
-    `default_max_steps` where it has one), or none with a step budget (`max_steps`), as in
-    `evoac train`."""
-    entry = get_entry(algo)
+    `max_episodes` None (or missing) is the preset's default budget (`registry.default_budget`:
+    episodes, or env steps), or none with a step budget (`max_steps`), as in `evoac train`."""
+    get_entry(algo)
     settings = dict(run_settings)
     if isinstance(settings.get("num_seeds"), list | tuple):  # seed ids; RunConfig counts them
         settings["seed_ids"] = tuple(settings.pop("num_seeds"))
     env_id = settings.get("env_id", RunConfig.env_id)
-    if settings.get("max_episodes") is None:  # a step budget alone is not cut by a default one
-        default = default_max_episodes(algo, env_id)
-        settings["max_episodes"] = 0 if settings.get("max_steps") else default
-        if not settings.get("max_steps") and not settings["max_episodes"]:
-            settings["max_steps"] = entry.default_max_steps
     settings["preset"] = resolve_preset(algo, settings.get("preset", RunConfig.preset), env_id)
-    algo_config = build_config(algo, settings["preset"], dict(overrides or {}))
+    if settings.get("max_episodes") is None:  # a step budget alone is not cut by a default one
+        episodes, steps = default_budget(algo, settings["preset"], env_id)
+        settings["max_episodes"] = 0 if settings.get("max_steps") else episodes
+        if not settings.get("max_steps") and not settings["max_episodes"]:
+            settings["max_steps"] = steps
+    algo_config = build_config(algo, settings["preset"], dict(overrides or {}), env_id)
     return validate(RunConfig(algo=algo, **settings)), algo_config
 
 

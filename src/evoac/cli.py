@@ -403,11 +403,13 @@ def list_all() -> None:
         ],
     )
     _print_table(
-        "presets:",
+        "presets (evoac/presets/ALGO.toml; an entry per env where the values differ):",
         [
-            (f"{name} --preset {preset}", entry.preset_descriptions.get(preset, ""))
+            (f"{name} --preset {preset}{_env_label(env_entry.envs)}", env_entry.describe())
             for name, entry in entries
-            for preset in entry.presets
+            for preset, by_env in entry.presets.items()
+            for key, env_entry in by_env.items()
+            if key == env_entry.envs[0]  # an entry serving several envs, once
         ],
     )
     _print_table(
@@ -420,16 +422,21 @@ def list_all() -> None:
     )
 
 
+def _env_label(envs: tuple[str, ...]) -> str:
+    return "" if envs == ("*",) else f" ({', '.join(envs)})"
+
+
 def _default_presets(algo: str) -> str:
     """`preset on ENV, ENV; ...; preset elsewhere`: what `algo` trains with by default."""
-    from evoac.registry import DEFAULT_PRESET, PAPER_ENVS, get_entry, resolve_preset
+    from evoac.registry import get_entry
 
-    keys = [key for key in get_entry(algo).env_presets if key != "*"]
+    defaults = get_entry(algo).book.defaults
     envs: dict[str, list[str]] = {}
-    for env_id in dict.fromkeys([*PAPER_ENVS, *keys]):
-        envs.setdefault(resolve_preset(algo, DEFAULT_PRESET, env_id), []).append(env_id)
+    for key, preset in defaults.items():
+        if key != "*":
+            envs.setdefault(preset, []).append(key)
     shown = [f"{preset} on {', '.join(ids)}" for preset, ids in envs.items()]
-    return "; ".join([*shown, f"{resolve_preset(algo, DEFAULT_PRESET, '')} elsewhere"])
+    return "; ".join([*shown, f"{defaults['*']} elsewhere"])
 
 
 def _print_table(title: str, rows: list[tuple[str, str]]) -> None:

@@ -422,7 +422,7 @@ def reproduce(
     out = Path(out)
     for entry in entries:
         for name in [name for name in wanted if name in entry.presets] or ["paper"]:
-            base = build_config(entry.name, name)
+            base = build_config(entry.name, name, env_id=env_id)
             own = registry.variants(entry.name, base)
             for variant in [v for v in variants if v in own] or own[:1]:
                 overrides = registry.variant_overrides(entry.name, base, variant)
@@ -435,7 +435,7 @@ def reproduce(
                     eval_every=1,  # after every iteration
                     early_stop=early_stop,
                 )
-                config = build_config(entry.name, name, overrides)
+                config = build_config(entry.name, name, overrides, env_id)
                 jobs.append((run, config, out / "runs" / f"{entry.name}-{name}-{variant}"))
     stats = f"preset {preset}, budget {budget:,} episodes"
     train_jobs(jobs, out, f"reproduce {env_id}", stats, progress=progress, overwrite=overwrite)

@@ -132,7 +132,7 @@ def suite_jobs(
     jobs = []
     for name in suite.algorithms:
         preset = env.presets.get(name) or resolve_preset(name, "paper", env.env_id)
-        config = build_config(name, preset)
+        config = build_config(name, preset, env_id=env.env_id)
         algo = get_entry(name).build(config, jax_env, env_params, spec.horizon)
         run = RunConfig(
             algo=name,

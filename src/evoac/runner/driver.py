@@ -54,7 +54,7 @@ def _trainer(run: RunConfig, algo_config: Any | None) -> Trainer:
     # The preset on record is the one trained: ppo's `paper` is its env's own.
     run = dataclasses.replace(run, preset=resolve_preset(run.algo, run.preset, run.env_id))
     if algo_config is None:
-        algo_config = build_config(run.algo, run.preset)
+        algo_config = build_config(run.algo, run.preset, env_id=run.env_id)
     return Trainer(run, validate(algo_config))
 
 
