@@ -359,3 +359,77 @@ def test_final_obs_is_each_envs_last_finished_episode_else_where_its_episode_got
         expected.append(next_obs[steps[-1] if steps.size else -1, env])
     np.testing.assert_array_equal(np.asarray(metrics[algorithm.EXPLORE_FINAL_OBS]), expected)
     assert ended.any(0).any() and not ended.any(0).all()  # both cases met
+
+
+def test_ortho_init_gives_sb3s_orthogonal_layers_and_gains():
+    from evoac import networks
+
+    algo = make_ppo(ortho_init=True)
+    state = algo.init(jax.random.PRNGKey(0))
+    for params, head_gain in ((state.actor_params, 0.01), (state.critic_params, 1.0)):
+        layers = params["params"]
+        for name, gain in (("Dense_0", np.sqrt(2.0)), ("Dense_1", np.sqrt(2.0))):
+            kernel = np.asarray(layers[name]["kernel"])  # [in, out]: orthonormal columns or rows
+            gram = kernel.T @ kernel if kernel.shape[0] >= kernel.shape[1] else kernel @ kernel.T
+            np.testing.assert_allclose(gram, gain**2 * np.eye(len(gram)), atol=1e-4)
+        head = np.asarray(layers[networks.output_layer(algo.actor)]["kernel"])
+        np.testing.assert_allclose(head.T @ head, head_gain**2 * np.eye(head.shape[1]), atol=1e-5)
+        assert not np.asarray(layers["Dense_0"]["bias"]).any()
+    plain = make_ppo().init(jax.random.PRNGKey(0)).actor_params["params"]["Dense_2"]["kernel"]
+    assert np.abs(np.asarray(plain)).max() > 0.05  # flax's default is not SB3's 0.01 head
+
+
+def test_schedules_anneal_over_the_runs_iterations_and_the_clip_range_too(tmp_path):
+    from evoac.config import FieldError
+    from evoac.ppo import remaining
+    from evoac.runner import RunConfig, Trainer
+
+    with pytest.raises(FieldError, match="anneal_iterations=0 .* resolved when a run is planned"):
+        make_ppo(anneal_iterations=0)
+    run = RunConfig(algo="ppo", env_id="CartPole-v1", num_seeds=1, max_episodes=0, max_steps=5120)
+    config = build_config("ppo", "cleanrl", {"anneal_iterations": 0, "anneal_clip": True})
+    trainer = Trainer(run, config)
+    assert trainer.algo_config.anneal_iterations == trainer.plan.total_iterations == 10
+    cfg = trainer.algo_config
+    np.testing.assert_allclose(
+        [remaining(cfg, jnp.int32(i)) for i in (0, 5, 10, 12)], [1.0, 0.5, 0.0, 0.0]
+    )
+    # At the schedule's end the clip range is 0: every ratio moved off 1 counts as clipped
+    # (all but the first minibatch's, before the first step, of 16).
+    algo = make_ppo(anneal_iterations=2, anneal_clip=True, anneal_lr=False)
+    state = algo.init(jax.random.PRNGKey(1))
+    fractions = []
+    for i in range(3):
+        state, metrics = algo.step(state, jax.random.PRNGKey(i))
+        fractions.append(float(metrics["losses/clipfrac"]))
+    assert int(state.iteration) == 3 and fractions[2] > 0.9 > fractions[0], fractions
+
+
+def test_reward_clip_bounds_the_normalised_rewards():
+    clipped, free = (make_ppo(norm_reward=True, reward_clip=clip) for clip in (0.01, 0.0))
+    state = free.init(jax.random.PRNGKey(0))
+    state, batch = free.rollout(state, jax.random.PRNGKey(1))
+    unbounded = free.normalize_rewards(state, batch)[1].rewards
+    bounded = clipped.normalize_rewards(state, batch)[1].rewards
+    assert float(unbounded.min()) > 0.01  # CartPole's rewards of 1, scaled
+    np.testing.assert_allclose(bounded, 0.01)
+
+
+@pytest.mark.parametrize("freq", [-1, 1])
+def test_gsde_holds_its_noise_matrix_for_a_rollout_unless_told_to_resample(freq):
+    from evoac import networks
+
+    algo = make_ppo(
+        "Pendulum-v1", use_sde=True, sde_sample_freq=freq, actor_hidden=(2,), num_steps=8,
+        num_envs=2, num_minibatches=2,
+    )  # fmt: skip
+    state = algo.init(jax.random.PRNGKey(0))
+    _, batch = algo.rollout(state, jax.random.PRNGKey(1))
+    outputs = networks.apply(algo.actor, state.actor_params, batch.obs)
+    mean, latent, _ = algo.distribution.split_sde(outputs)
+    noise = np.asarray(batch.actions - mean)[..., 0]  # [step, env]: latent @ (std * eps)
+    for env in range(2):  # 8 steps, 2 latent units: one matrix explains them all, or none
+        z = np.asarray(latent[:, env])
+        fit = np.linalg.lstsq(z, noise[:, env], rcond=None)[0]
+        residual = np.abs(z @ fit - noise[:, env]).max()
+        assert (residual < 1e-4) == (freq == -1), residual

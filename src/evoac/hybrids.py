@@ -196,7 +196,10 @@ class VanillaHybrid(Hybrid):
     def build(self, strategy: Strategy | None) -> None:
         config, learner = self.config, self.learner
         renamed = {name: getattr(config, own) for name, own in config.es_fields.items()}
-        es_config = project(config, ESConfig, selection=config.es_update, **renamed)
+        # The actor starts as the learner's: ES's own initialisation (zero_init) has no say.
+        es_config = project(
+            config, ESConfig, selection=config.es_update, zero_init=False, **renamed
+        )
         args = (self.env, self.env_params, self.horizon)
         self.es = ES(es_config, *args, actor=learner.actor, strategy=strategy)
         self.strategy = self.es.strategy
@@ -333,6 +336,10 @@ class EPPOConfig(EvolutionarySettings, PPOConfig):
     ppo_updates: int = option(
         1, "PPO iterations (rollout + update epochs) of every member per generation", low=1
     )
+
+    @property
+    def updates_per_iteration(self) -> int:
+        return self.ppo_updates
 
     def member_updates(self, episodes_per_update: int) -> int:
         return self.ppo_updates

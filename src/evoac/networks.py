@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import flax.linen as nn
@@ -11,8 +12,44 @@ import jax.numpy as jnp
 import numpy as np
 
 from evoac import exploration
+from evoac.config import option
 
 ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh}
+
+ORTHO_GAINS = {"hidden": float(np.sqrt(2.0)), "policy": 0.01, "value": 1.0}
+"""SB3's orthogonal initialisation gains (`ortho_init`): hidden layers, the actor's output
+layer, the critic's; biases start at zero."""
+
+
+def orthogonal(gain: float) -> Callable[..., jax.Array]:
+    """flax's `orthogonal(gain)` initialiser (the Q of a Gaussian matrix's QR, R's diagonal
+    positive) by Gram-Schmidt, twice per column: a batched LAPACK QR under the seeds' `vmap`
+    and `shard_map` wedged XLA's CPU thread pool here (jaxlib 0.10.2), as in `EvosaxES`."""
+
+    def init(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+        rows, cols = int(np.prod(shape[:-1])), shape[-1]
+        tall = (max(rows, cols), min(rows, cols))
+        a = jax.random.normal(key, tall, dtype)
+        index = jnp.arange(tall[1])
+
+        def column(j, q):
+            v = a[:, j]
+            for _ in range(2):  # the second pass restores orthogonality lost to rounding
+                v = v - q @ jnp.where(index < j, q.T @ v, 0.0)
+            return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+        q = jax.lax.fori_loop(0, tall[1], column, jnp.zeros(tall, dtype))
+        q = q if rows >= cols else q.T
+        return gain * q.reshape(shape)
+
+    return init
+
+
+@dataclass(frozen=True)
+class InitSettings:
+    ortho_init: bool = option(
+        False, "orthogonal initialisation, SB3's gains: sqrt(2) hidden, 0.01 policy, 1 value"
+    )
 
 
 class MLP(nn.Module):
@@ -33,6 +70,13 @@ class MLP(nn.Module):
     obs_norm: bool = False
     obs_norm_clip: float = 10.0
     log_std_init: float | None = None
+    output_gain: float | None = None
+    """Orthogonal initialisation: the output layer's gain (the hidden layers' `sqrt(2)`);
+    None: flax's default initialisers."""
+    sde: bool = False
+    """gSDE (with `log_std_init`): the output is `[means, latent, log_std]`, the last hidden
+    layer's activations (no gradient: SB3's `learn_features=False`) and a `[latent * out_dim]`
+    log-std matrix, flattened (`distributions.StateDependentGaussian`)."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -44,12 +88,21 @@ class MLP(nn.Module):
                 for name, value in init.items()
             }
             x = exploration.normalize(jax.lax.stop_gradient(stats), x, self.obs_norm_clip)
+        hidden, output = {}, {}
+        if self.output_gain is not None:
+            hidden = {"kernel_init": orthogonal(ORTHO_GAINS["hidden"])}
+            output = {"kernel_init": orthogonal(self.output_gain)}
         for size in self.hidden_sizes:
-            x = act(nn.Dense(size)(x))
-        out = nn.Dense(self.out_dim)(x)
+            x = act(nn.Dense(size, **hidden)(x))
+        out = nn.Dense(self.out_dim, **output)(x)
         if self.log_std_init is None:
             return out
         init = nn.initializers.constant(self.log_std_init)
+        if self.sde:
+            log_std = self.param(LOG_STD, init, (x.shape[-1] * self.out_dim,))
+            latent = jax.lax.stop_gradient(x)
+            shape = out.shape[:-1] + log_std.shape
+            return jnp.concatenate([out, latent, jnp.broadcast_to(log_std, shape)], -1)
         return with_log_std(out, self.param(LOG_STD, init, (self.out_dim,)))
 
 
@@ -69,11 +122,16 @@ def make_actor(
     obs_norm: bool = False,
     obs_norm_clip: float = 10.0,
     log_std_init: float | None = None,
+    output_gain: float | None = None,
+    sde: bool = False,
 ) -> MLP:
     """Policy network: the MLP outputs the parameters of the action distribution
     (`evoac.distributions`): a categorical's logits, one per action (`out_dim` of them), or a
     Gaussian's `out_dim` means and its log-std parameter (with `log_std_init`)."""
-    return MLP(tuple(hidden_sizes), out_dim, activation, obs_norm, obs_norm_clip, log_std_init)
+    return MLP(
+        tuple(hidden_sizes), out_dim, activation, obs_norm, obs_norm_clip, log_std_init,
+        output_gain, sde,
+    )  # fmt: skip
 
 
 def make_critic(
@@ -81,24 +139,28 @@ def make_critic(
     activation: str = "relu",
     obs_norm: bool = False,
     obs_norm_clip: float = 10.0,
+    output_gain: float | None = None,
 ) -> MLP:
     """State-value function; the paper's has one hidden layer of 10 ReLU units."""
-    return MLP(tuple(hidden_sizes), 1, activation, obs_norm, obs_norm_clip)
+    return MLP(tuple(hidden_sizes), 1, activation, obs_norm, obs_norm_clip, None, output_gain)
 
 
 def actor_and_critic(config: Any, distribution: Any) -> tuple[MLP, MLP]:
     """The actor (outputs and options for `distribution`) and the critic that an
     actor-critic learner's `config` (`actor_hidden`, `critic_hidden`, `activation`,
-    `obs_norm`, `obs_norm_clip`) asks for."""
+    `obs_norm`, `obs_norm_clip`, `ortho_init`) asks for."""
     norm = (config.obs_norm, config.obs_norm_clip)
+    ortho = config.ortho_init
     actor = make_actor(
         config.actor_hidden,
         distribution.out_dim,
         config.activation,
         *norm,
         **distribution.actor_options,
+        output_gain=ORTHO_GAINS["policy"] if ortho else None,
     )
-    return actor, make_critic(config.critic_hidden, config.activation, *norm)
+    critic_gain = ORTHO_GAINS["value"] if ortho else None
+    return actor, make_critic(config.critic_hidden, config.activation, *norm, critic_gain)
 
 
 def init_params(net: MLP, key: jax.Array, obs_dim: int) -> Any:
@@ -140,8 +202,10 @@ def forward(net: MLP, variables: Any, x: jax.Array) -> jax.Array:
     dot is slower than multiply-adds, which fuse into the layers' other elementwise work
     (evaluations and ES candidates ran faster so; benchmarks/LOG.md). Gradients must go
     through `net.apply` or `batch_apply` (the backward of these multiply-adds is far slower).
-    They agree to rounding.
+    They agree to rounding. A gSDE actor (`net.sde`) runs `net.apply`.
     """
+    if net.sde:
+        return net.apply(variables, x)
     if net.obs_norm:
         x = exploration.normalize(variables[exploration.OBS_NORM], x, net.obs_norm_clip)
     layers = variables["params"]
@@ -193,6 +257,8 @@ def batch_apply(net: MLP) -> Any:
     inputs and takes every contraction as one dot (`_dense_grads`), faster than autodiff of
     `apply` (benchmarks/LOG.md).
     """
+    if net.sde:  # its latent output and log-std matrix: flax's autodiff
+        return net.apply
     act, act_grad = ACTIVATIONS[net.activation], ACTIVATION_GRADS[net.activation]
     depth = len(net.hidden_sizes)
 

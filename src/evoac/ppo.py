@@ -32,6 +32,7 @@ Actions go through `self.distribution` only (`sample`, `log_prob_and_entropy`,
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -53,13 +54,33 @@ from evoac.config import FieldError, option
 from evoac.distributions import ActionSettings
 from evoac.envs import env_dims
 from evoac.exploration import ObsNormSettings
+from evoac.networks import InitSettings
 
 NO_RETURN = float(jnp.finfo(jnp.float32).min)
 """`train/return_mean` and `train/return_max` before any training episode has finished."""
 
 
+class RunLengthSchedules:
+    """`for_run`: a config whose `anneal_iterations=0` means the run's length, resolved by the
+    runner once the run is planned (`runner.Trainer`)."""
+
+    def for_run(self, total_iterations: int) -> Any:
+        """This config with `anneal_iterations=0` (the run's) resolved: the learner's updates
+        over `total_iterations` of the algorithm (`updates_per_iteration` of them each)."""
+        annealed = self.anneal_lr or getattr(self, "anneal_clip", False)
+        if self.anneal_iterations or not annealed:
+            return self
+        updates = max(1, total_iterations * self.updates_per_iteration)
+        return dataclasses.replace(self, anneal_iterations=updates)
+
+    @property
+    def updates_per_iteration(self) -> int:
+        """Learner updates (rollout + epochs) per iteration of the algorithm that runs it."""
+        return 1
+
+
 @dataclass(frozen=True)
-class PPOConfig(ActionSettings, ObsNormSettings):
+class PPOConfig(ActionSettings, ObsNormSettings, InitSettings, RunLengthSchedules):
     actor_hidden: tuple[int, ...] = option((64, 64), "actor hidden layer sizes", low=1)
     critic_hidden: tuple[int, ...] = option((64, 64), "critic hidden layer sizes", low=1)
     activation: str = option("tanh", "hidden activation", choices=("relu", "tanh"))
@@ -68,9 +89,15 @@ class PPOConfig(ActionSettings, ObsNormSettings):
     learning_rate: float = option(
         2.5e-4, "Adam learning rate", low=0.0, low_open=True, batchable=True
     )
-    anneal_lr: bool = option(True, "anneal the learning rate linearly towards 0")
+    anneal_lr: bool = option(
+        True, "anneal the learning rate linearly to 0 (SB3's lin_X, CleanRL's anneal_lr)"
+    )
+    anneal_clip: bool = option(False, "anneal clip_coef linearly to 0 as anneal_lr does (lin_X)")
     anneal_iterations: int = option(
-        1000, "anneal_lr: iterations over which the rate falls to 0 (then stays)", low=1
+        1000,
+        "iterations over which anneal_lr and anneal_clip fall to 0 (then stay); 0: the run's "
+        "budget, as SB3's schedules (set when the run is planned)",
+        low=0,
     )
     gamma: float = option(0.99, "discount factor", low=0.0, high=1.0, batchable=True)
     gae_lambda: float = option(0.95, "GAE lambda", low=0.0, high=1.0, batchable=True)
@@ -89,6 +116,14 @@ class PPOConfig(ActionSettings, ObsNormSettings):
         "scale the update's rewards by the running std of each env's discounted return "
         "(Gymnasium's NormalizeReward); returns reported stay raw",
     )
+    reward_clip: float = option(
+        0.0, "norm_reward: clip scaled rewards to +-this (SB3's VecNormalize: 10; 0: none)", low=0.0
+    )
+
+    @property
+    def num_envs_field(self) -> str:
+        """The field `--num-envs` sets: the envs each seed steps side by side."""
+        return "num_envs"
 
 
 class PPOState(struct.PyTreeNode):
@@ -103,6 +138,7 @@ class PPOState(struct.PyTreeNode):
     finished_any: jax.Array  # [num_envs] bool: whether `last_return` holds one
     discounted_return: jax.Array  # [num_envs]: norm_reward's running discounted return
     return_stats: Any  # norm_reward: running moments of `discounted_return` (one column)
+    iteration: jax.Array  # int32: PPO iterations done (the schedules' clock)
 
 
 class Rollout(struct.PyTreeNode):
@@ -149,6 +185,12 @@ def gae(
     return advantages, advantages + values
 
 
+def remaining(config: Any, iteration: jax.Array) -> jax.Array:
+    """`1 - iteration / anneal_iterations`, floored at 0: the share of a linear schedule left
+    (SB3's progress_remaining) at the start of PPO iteration `iteration` (from 0)."""
+    return jnp.maximum(0.0, 1.0 - iteration / config.anneal_iterations)
+
+
 def clipped_surrogate(
     log_probs: jax.Array, old_log_probs: jax.Array, advantages: jax.Array, clip_coef: float
 ) -> jax.Array:
@@ -167,6 +209,12 @@ class PPO:
 
     def __init__(self, config: PPOConfig, env: Any, env_params: Any, horizon: int):
         batch = config.num_envs * config.num_steps
+        if config.anneal_iterations == 0 and (config.anneal_lr or config.anneal_clip):
+            raise FieldError(
+                PPOConfig, "anneal_iterations", 0,
+                "(the run's length) is resolved when a run is planned (`PPOConfig.for_run`); "
+                "give a count of iterations to build PPO outside a run",
+            )  # fmt: skip
         if batch % config.num_minibatches:
             raise FieldError(
                 PPOConfig, "num_minibatches", config.num_minibatches,
@@ -193,13 +241,16 @@ class PPO:
         updates_per_iteration = cfg.update_epochs * cfg.num_minibatches
 
         def rate(count):  # CleanRL's: lr * (1 - iteration / anneal_iterations), per iteration
-            done = (count // updates_per_iteration) / cfg.anneal_iterations
-            return cfg.learning_rate * jnp.maximum(0.0, 1.0 - done)
+            return cfg.learning_rate * remaining(cfg, count // updates_per_iteration)
 
-        adam = optax.adam(rate if cfg.anneal_lr else cfg.learning_rate, eps=1e-5)
+        base = self._base_optimizer(rate if cfg.anneal_lr else cfg.learning_rate)
         if cfg.max_grad_norm > 0:
-            return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
-        return adam
+            return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), base)
+        return base
+
+    def _base_optimizer(self, rate: Any) -> optax.GradientTransformation:
+        """The optimiser under the gradient clip: Adam with eps 1e-5 (CleanRL's and SB3's)."""
+        return optax.adam(rate, eps=1e-5)
 
     # ---- the Learner members ----------------------------------------------------------------
 
@@ -226,6 +277,7 @@ class PPO:
             finished_any=jnp.zeros((self.config.num_envs,), bool),
             discounted_return=zeros,
             return_stats=exploration.obs_stats_init(1),
+            iteration=jnp.int32(0),
         )
 
     def policy_params(self, state: PPOState) -> Any:
@@ -268,12 +320,24 @@ class PPO:
     def rollout(self, state: PPOState, key: jax.Array) -> tuple[PPOState, Rollout]:
         """`num_steps` steps of every environment from where the last rollout stopped."""
         step_env = jax.vmap(self.env.step, in_axes=(0, 0, 0, None))
+        distribution, num_envs = self.distribution, self.config.num_envs
+        # gSDE's noise matrices: drawn at the rollout's start, then every `resample_every`.
+        held = distribution.draw_noise(jax.random.fold_in(key, 1), num_envs)
 
-        def one_step(carry, step_key):
-            env_state, obs, running = carry
+        def one_step(carry, step):
+            env_state, obs, running, noise = carry
+            step_key, t = step
             policy_key, env_key = jax.random.split(step_key)
             outputs = networks.apply(self.actor, state.actor_params, obs)
-            actions = self.distribution.sample(policy_key, outputs)
+            if noise is None:
+                actions = distribution.sample(policy_key, outputs)
+            else:
+                if distribution.resample_every:
+                    fresh = distribution.draw_noise(policy_key, num_envs)
+                    noise = jnp.where(
+                        (t > 0) & (t % distribution.resample_every == 0), fresh, noise
+                    )
+                actions = distribution.sample_with_noise(policy_key, outputs, noise)
             log_probs = self.distribution.log_prob_and_entropy(outputs, actions)[0]
             env_keys = jax.random.split(env_key, self.config.num_envs)
             next_obs, env_state, reward, terminated, truncated, info = step_env(
@@ -292,11 +356,12 @@ class PPO:
                 next_obs=info["final_observation"],
                 ended_return=jnp.where(ended, running, 0.0),
             )
-            return (env_state, next_obs, jnp.where(ended, 0.0, running)), row
+            return (env_state, next_obs, jnp.where(ended, 0.0, running), noise), row
 
-        carry = (state.env_state, state.obs, state.episode_return)
+        carry = (state.env_state, state.obs, state.episode_return, held)
         keys = jax.random.split(key, self.config.num_steps)
-        (env_state, obs, running), batch = jax.lax.scan(one_step, carry, keys)
+        steps = (keys, jnp.arange(self.config.num_steps))
+        (env_state, obs, running, _), batch = jax.lax.scan(one_step, carry, steps)
         return state.replace(env_state=env_state, obs=obs, episode_return=running), batch
 
     def episode_metrics(self, state: PPOState, batch: Rollout) -> tuple[PPOState, dict]:
@@ -349,24 +414,28 @@ class PPO:
         running, returns = jax.lax.scan(accumulate, state.discounted_return, (batch.rewards, ended))
         moments = exploration.batch_moments(returns[..., None], jnp.ones(returns.shape, bool))
         stats = exploration.update_obs_stats(state.return_stats, moments)
-        scale = jax.lax.rsqrt(stats["var"][0] + 1e-8)
+        scaled = batch.rewards * jax.lax.rsqrt(stats["var"][0] + 1e-8)
+        if self.config.reward_clip > 0:
+            scaled = jnp.clip(scaled, -self.config.reward_clip, self.config.reward_clip)
         state = state.replace(discounted_return=running, return_stats=stats)
-        return state, batch.replace(rewards=batch.rewards * scale)
+        return state, batch.replace(rewards=scaled)
 
     # ---- update -----------------------------------------------------------------------------
 
-    def loss(self, params: dict, minibatch: dict) -> tuple[jax.Array, dict]:
-        """PPO's loss on a flat minibatch of steps, and its parts."""
+    def loss(
+        self, params: dict, minibatch: dict, clip_coef: jax.Array | float | None = None
+    ) -> tuple[jax.Array, dict]:
+        """PPO's loss on a flat minibatch of steps (the surrogate clipped at `clip_coef`,
+        default the config's), and its parts."""
         cfg = self.config
+        clip_coef = cfg.clip_coef if clip_coef is None else clip_coef
         log_probs, entropy = self.actor_scores(
             params["actor"], minibatch["obs"], minibatch["actions"]
         )
         advantages = minibatch["advantages"]
         if cfg.norm_adv:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        policy_loss = clipped_surrogate(
-            log_probs, minibatch["log_probs"], advantages, cfg.clip_coef
-        )
+        policy_loss = clipped_surrogate(log_probs, minibatch["log_probs"], advantages, clip_coef)
         values = self.critic_batch(params["critic"], minibatch["obs"])[..., 0]
         returns, old_values = minibatch["returns"], minibatch["values"]
         value_loss = (values - returns) ** 2
@@ -381,7 +450,7 @@ class PPO:
             "value": value_loss,
             "entropy": entropy,
             "approx_kl": ((jnp.exp(log_ratio) - 1.0) - log_ratio).mean(),
-            "clipfrac": (jnp.abs(jnp.exp(log_ratio) - 1.0) > cfg.clip_coef).mean(),
+            "clipfrac": (jnp.abs(jnp.exp(log_ratio) - 1.0) > clip_coef).mean(),
         }
         return policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_loss, parts
 
@@ -404,10 +473,13 @@ class PPO:
         }
         data = jax.tree.map(lambda x: x.reshape(self.steps_per_iteration, *x.shape[2:]), data)
         grad = jax.grad(self.loss, has_aux=True)
+        clip_coef = cfg.clip_coef
+        if cfg.anneal_clip:
+            clip_coef = cfg.clip_coef * remaining(cfg, state.iteration)
 
         def minibatch_step(carry, minibatch):
             params, opt_state = carry
-            grads, parts = grad(params, minibatch)
+            grads, parts = grad(params, minibatch, clip_coef)
             updates, opt_state = self.optimizer.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state), parts
 
@@ -423,7 +495,10 @@ class PPO:
         keys = jax.random.split(key, cfg.update_epochs)
         (params, opt_state), parts = jax.lax.scan(epoch, (params, state.opt_state), keys)
         state = state.replace(
-            actor_params=params["actor"], critic_params=params["critic"], opt_state=opt_state
+            actor_params=params["actor"],
+            critic_params=params["critic"],
+            opt_state=opt_state,
+            iteration=state.iteration + 1,
         )
         return state, {LOSSES + name: value.mean() for name, value in parts.items()}
 

@@ -106,14 +106,22 @@ class Trainer(Program):
                 "own) or pick another algorithm"
             )
         env, env_params, spec = make_env(run.env_id, run.vector_mode)
-        algorithm = self.entry.build(algo_config, env, env_params, spec.horizon)
+        # Schedules over the run's length (ppo's anneal_iterations=0) are resolved once the
+        # plan knows it; the plan does not depend on them, so a stand-in length plans it.
+        run_length = getattr(type(algo_config), "for_run", None)
+        planned = run_length(algo_config, 1) if run_length else algo_config
+        algorithm = self.entry.build(planned, env, env_params, spec.horizon)
         if not isinstance(algorithm, Algorithm):  # a registration that misses the contract
             raise EvoacError(
                 f"{run.algo} builds a {type(algorithm).__name__}, which is not an "
                 f"evoac.algorithm.Algorithm: it lacks "
                 f"{', '.join(missing_members(algorithm, Algorithm))}"
             )
-        super().__init__(run, env, env_params, spec, algorithm, Plan.make(run, algorithm, spec))
+        plan = Plan.make(run, algorithm, spec)
+        if run_length and run_length(algo_config, plan.total_iterations) != algo_config:
+            self.algo_config = run_length(algo_config, plan.total_iterations)
+            algorithm = self.entry.build(self.algo_config, env, env_params, spec.horizon)
+        super().__init__(run, env, env_params, spec, algorithm, plan)
         self.compiled_ahead_s = 0.0  # see `compile`
         self.init_compile_s = 0.0  # see `initial_carries`
 
