@@ -270,3 +270,34 @@ def test_tanh_squash_is_an_option_of_continuous_envs_only():
         A2C(A2CConfig(action_squash="tanh"), env, env_params, 200)
     with pytest.raises(EvoacError, match="needs finite action bounds"):
         DiagonalGaussian((-np.inf,), (1.0,), squash="tanh")
+
+
+def test_gsde_samples_latent_times_a_held_matrix_and_scores_its_normal():
+    from scipy.stats import norm
+
+    from evoac.distributions import StateDependentGaussian
+
+    dist = StateDependentGaussian((-2.0,), (2.0,), -0.5, "clip", latent_dim=3)
+    rng = np.random.default_rng(0)
+    mean, latent = rng.normal(size=(5, 1)), rng.normal(size=(5, 3))
+    log_std = rng.normal(size=(3, 1)) * 0.3
+    outputs = jnp.asarray(
+        np.concatenate([mean, latent, np.broadcast_to(log_std.ravel(), (5, 3))], -1), jnp.float32
+    )
+    eps = rng.normal(size=(5, 3, 1))
+    actions = dist.sample_with_noise(jax.random.PRNGKey(0), outputs, jnp.asarray(eps))
+    want = mean + np.einsum("nl,nld->nd", latent, np.exp(log_std) * eps)
+    np.testing.assert_allclose(np.asarray(actions), want, rtol=1e-5, atol=1e-5)
+    std = np.sqrt((latent**2) @ np.exp(log_std) ** 2 + 1e-6)
+    log_prob, entropy = dist.log_prob_and_entropy(outputs, actions)
+    np.testing.assert_allclose(log_prob, norm.logpdf(want, mean, std).sum(-1), rtol=1e-4)
+    np.testing.assert_allclose(entropy, norm.entropy(mean, std).sum(-1), rtol=1e-4)
+
+
+def test_use_sde_is_refused_on_discrete_actions_in_one_line():
+    from evoac.config import FieldError
+    from evoac.registry import build_config
+
+    env, env_params, _ = make_env("CartPole-v1")
+    with pytest.raises(FieldError, match="use_sde=True applies only to continuous action"):
+        distributions.for_env(env, env_params, build_config("ppo", overrides={"use_sde": True}))

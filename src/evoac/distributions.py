@@ -129,6 +129,18 @@ class Acting:
         """The greedy action computed more cheaply than from the outputs, or None."""
         return None
 
+    resample_every: int = 0
+    """Exploration noise held across steps (gSDE): steps between fresh draws within a
+    rollout (0: once per rollout); `draw_noise` is None for a distribution with none."""
+
+    def draw_noise(self, key: jax.Array, batch: int) -> Any:
+        """Fresh exploration noise for `batch` envs, or None where each sample draws its own."""
+        return None
+
+    def sample_with_noise(self, key: jax.Array, outputs: jax.Array, noise: Any) -> jax.Array:
+        """A sample that uses the held `noise` (from `draw_noise`); `sample` where None."""
+        return self.sample(key, outputs)
+
 
 def _sign_action(difference: jax.Array) -> jax.Array:
     """Action 1 where its logit is the larger, else 0 (`argmax` also breaks ties to 0)."""
@@ -237,7 +249,15 @@ class ActionSettings:
     log_std_init: float = option(
         LOG_STD_INIT,
         "continuous actions: initial log-std of the Gaussian policy (state-independent, "
-        "trained with the actor)",
+        "trained with the actor; with use_sde, of the exploration matrix)",
+    )
+    use_sde: bool = option(
+        False,
+        "continuous actions: gSDE, noise = latent features x a matrix held across steps "
+        "(Raffin et al. 2021, SB3's use_sde)",
+    )
+    sde_sample_freq: int = option(
+        -1, "use_sde: steps between fresh noise matrices (-1: once per rollout, SB3's)", low=-1
     )
     action_squash: str = option(
         "clip",
@@ -247,7 +267,7 @@ class ActionSettings:
     )
 
 
-CONTINUOUS_ONLY = ("log_std_init", "action_squash")
+CONTINUOUS_ONLY = ("log_std_init", "action_squash", "use_sde", "sde_sample_freq")
 """`ActionSettings` fields that discrete action spaces refuse away from their defaults."""
 
 
@@ -371,6 +391,75 @@ class DiagonalGaussian(Acting):
         return self.clip_numpy(mean)
 
 
+SDE_EPS = 1e-6
+"""Added to gSDE's variance before the square root, as SB3's `StateDependentNoiseDistribution`."""
+
+
+@dataclass(frozen=True)
+class StateDependentGaussian(DiagonalGaussian):
+    """gSDE, generalized state-dependent exploration (Raffin et al. 2021), as SB3's
+    `StateDependentNoiseDistribution` with its defaults (full std, no expln, features not
+    learnt through the noise).
+
+    The actor (`networks.MLP` with `sde`) outputs the means, its last hidden layer's
+    activations `z` (`latent_dim` of them, no gradient) and a log-std matrix `[latent, dims]`.
+    An action is `mean + z @ E` with `E = exp(log_std) * eps`, `eps` standard normal `[latent,
+    dims]` held for `resample_every` steps of a rollout (`draw_noise`, `sample_with_noise`);
+    so `pi(a|s)` is a normal per dimension with variance `z**2 @ exp(log_std)**2`, whose
+    log-density and entropy the update uses. `sample` draws a fresh matrix each call.
+    """
+
+    latent_dim: int = 0
+    resample_every: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.squash != "clip":
+            raise EvoacError("use_sde supports action_squash=clip only (SB3's gSDE default)")
+
+    @property
+    def actor_options(self) -> dict[str, Any]:
+        return {"log_std_init": self.log_std_init, "sde": True}
+
+    def split_sde(self, outputs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """`(mean [..., dims], latent [..., latent], log_std [..., latent, dims])`."""
+        dims, latent = self.out_dim, self.latent_dim
+        log_std = outputs[..., dims + latent :].reshape(*outputs.shape[:-1], latent, dims)
+        return outputs[..., :dims], outputs[..., dims : dims + latent], log_std
+
+    def split(self, outputs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """`(mean, log of the action's std)`: the normal `pi(.|s)` is, per dimension."""
+        mean, latent, log_std = self.split_sde(outputs)
+        variance = ((latent * latent)[..., :, None] * jnp.exp(2.0 * log_std)).sum(-2)
+        return mean, 0.5 * jnp.log(variance + SDE_EPS)
+
+    def draw_noise(self, key: jax.Array, batch: int) -> jax.Array:
+        return jax.random.normal(key, (batch, self.latent_dim, self.out_dim))
+
+    def sample_with_noise(self, key: jax.Array, outputs: jax.Array, noise: Any) -> jax.Array:
+        mean, latent, log_std = self.split_sde(outputs)
+        return mean + (latent[..., :, None] * jnp.exp(log_std) * noise).sum(-2)
+
+    def sample(self, key: jax.Array, outputs: jax.Array) -> jax.Array:
+        eps = jax.random.normal(key, (*outputs.shape[:-1], self.latent_dim, self.out_dim))
+        return self.sample_with_noise(key, outputs, eps)
+
+    def log_prob_and_entropy_fn(
+        self, net: Any, batch_apply: Callable[[Any], Apply] = networks.batch_apply
+    ) -> Callable[[Any, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]:
+        return lambda variables, obs, actions: self.log_prob_and_entropy(
+            net.apply(variables, obs), actions
+        )
+
+    def numpy_action(
+        self, outputs: np.ndarray, rng: np.random.Generator | None = None
+    ) -> np.ndarray:
+        mean, log_std = (np.asarray(x, np.float64) for x in self.split(jnp.asarray(outputs)))
+        if rng is not None:
+            mean = mean + np.exp(log_std) * rng.standard_normal(mean.shape)
+        return self.clip_numpy(mean)
+
+
 def for_action_space(space: Any, settings: Any = None) -> Categorical | DiagonalGaussian:
     """The distribution of an env's action space (a gymnax space).
 
@@ -380,7 +469,14 @@ def for_action_space(space: Any, settings: Any = None) -> Categorical | Diagonal
     if is_continuous(space):
         low, high = box_bounds(space)
         log_std_init = getattr(settings, "log_std_init", LOG_STD_INIT)
-        return DiagonalGaussian(low, high, log_std_init, getattr(settings, "action_squash", "clip"))
+        squash = getattr(settings, "action_squash", "clip")
+        if getattr(settings, "use_sde", False):
+            hidden = getattr(settings, "actor_hidden", ())
+            if not hidden:
+                raise EvoacError("use_sde needs an actor with a hidden layer (its latent)")
+            every = max(0, settings.sde_sample_freq)
+            return StateDependentGaussian(low, high, log_std_init, squash, hidden[-1], every)
+        return DiagonalGaussian(low, high, log_std_init, squash)
     if hasattr(space, "n"):
         for name in CONTINUOUS_ONLY:
             default = ActionSettings.__dataclass_fields__[name].default
