@@ -216,3 +216,98 @@ def test_update_equals_an_update_through_flax_autodiff(cartpole):
         np.testing.assert_allclose(g, e, rtol=1e-5, atol=1e-6)
     for name, value in expected_metrics.items():
         np.testing.assert_allclose(got_metrics[name], value, rtol=1e-5, atol=1e-6)
+
+
+def nstep_a2c(env_id="CartPole-v1", **overrides):
+    from evoac.envs import make_env
+
+    env, env_params, spec = make_env(env_id)
+    config = dataclasses.replace(A2CConfig(), mode="nstep", num_envs=3, num_steps=4, **overrides)
+    return A2C(config, env, env_params, spec.horizon)
+
+
+def test_nstep_a2c_loss_and_gradient_are_sb3s_on_a_rollout():
+    from evoac import networks
+    from evoac.a2c import NStepA2C
+    from evoac.ppo import gae
+
+    algo = nstep_a2c(entropy_coef=0.01, value_coef=0.5, gae_lambda=0.9)
+    assert isinstance(algo, NStepA2C) and algo.steps_per_iteration == 12
+    state = algo.init(jax.random.PRNGKey(0))
+    _, batch = algo.rollout(state, jax.random.PRNGKey(1))
+    params = {"actor": state.actor_params, "critic": state.critic_params}
+
+    def sb3_loss(params):  # SB3's A2C.train on the flattened rollout, through flax's autodiff
+        critic = lambda x: algo.critic.apply(params["critic"], x)[..., 0]  # noqa: E731
+        values = jax.lax.stop_gradient(critic(batch.obs))
+        next_values = jax.lax.stop_gradient(critic(batch.next_obs))
+        adv, returns = gae(
+            batch.rewards, values, next_values, batch.terminated, batch.truncated, 0.99, 0.9
+        )
+        logits = algo.actor.apply(params["actor"], batch.obs)
+        log_p = jax.nn.log_softmax(logits)
+        taken = jnp.take_along_axis(log_p, batch.actions[..., None], -1)[..., 0]
+        entropy = -(jnp.exp(log_p) * log_p).sum(-1).mean()
+        value_loss = ((returns - critic(batch.obs)) ** 2).mean()
+        return -(adv * taken).mean() + 0.5 * value_loss - 0.01 * entropy
+
+    values = networks.batch_apply(algo.critic)(state.critic_params, batch.obs)[..., 0]
+    next_values = networks.batch_apply(algo.critic)(state.critic_params, batch.next_obs)[..., 0]
+    adv, returns = gae(
+        batch.rewards, values, next_values, batch.terminated, batch.truncated, 0.99, 0.9
+    )
+    flat = lambda x: x.reshape(12, *x.shape[2:])  # noqa: E731
+    minibatch = {"obs": flat(batch.obs), "actions": flat(batch.actions),
+                 "advantages": flat(adv), "returns": flat(returns)}  # fmt: skip
+    total = algo.loss(params, minibatch)[0]
+    np.testing.assert_allclose(total, sb3_loss(params), rtol=1e-5)
+    got = jax.grad(lambda p: algo.loss(p, minibatch)[0])(params)
+    want = jax.grad(sb3_loss)(params)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-6)
+
+
+def test_rmsprop_is_torchs_with_eps_outside_the_root():
+    from evoac.a2c import rmsprop
+
+    config = A2CConfig(optimizer="rmsprop", rmsprop_alpha=0.9, rmsprop_eps=0.1)
+    opt = rmsprop(0.5, config)
+    params = jnp.zeros(3)
+    state = opt.init(params)
+    square, want = np.zeros(3), np.zeros(3)
+    for g in ([1.0, -2.0, 0.5], [0.3, 0.1, -1.0]):
+        updates, state = opt.update(jnp.asarray(g), state, params)
+        params = params + updates
+        square = 0.9 * square + 0.1 * np.square(g)
+        want = want - 0.5 * np.asarray(g) / (np.sqrt(square) + 0.1)
+    np.testing.assert_allclose(params, want, rtol=1e-6)
+
+
+def test_settings_the_mode_or_optimiser_would_ignore_are_refused_in_one_line():
+    from evoac.config import FieldError
+    from evoac.envs import make_env
+
+    env, env_params, spec = make_env("CartPole-v1")
+    cases = [
+        ({"num_envs": 4}, "num_envs=4 applies only to mode=nstep"),
+        ({"mode": "nstep", "critic_lr": 0.03}, "critic_lr=0.03 applies only to mode=episodic"),
+        ({"rmsprop_eps": 0.1}, "rmsprop_eps=0.1 applies only to optimizer=rmsprop"),
+    ]
+    for overrides, message in cases:
+        with pytest.raises(FieldError, match=message):
+            A2C(dataclasses.replace(A2CConfig(), **overrides), env, env_params, spec.horizon)
+
+
+def test_the_hybrids_drive_an_nstep_a2c_learner():
+    from evoac.envs import make_env
+    from evoac.registry import build_config, get_entry
+
+    env, env_params, spec = make_env("CartPole-v1")
+    for algo in ("vanilla-ea2c", "ea2c"):
+        overrides = {"mode": "nstep", "num_envs": 2, "num_steps": 5, "population_size": 4}
+        config = build_config(algo, "paper", overrides)
+        hybrid = get_entry(algo).build(config, env, env_params, spec.horizon)
+        state, metrics = jax.jit(hybrid.step)(
+            hybrid.init(jax.random.PRNGKey(0)), jax.random.PRNGKey(1)
+        )
+        assert int(metrics["train/steps"]) > 0, algo

@@ -320,3 +320,19 @@ def test_a_run_config_choice_field_becomes_an_option_with_its_choices(monkeypatc
     assert err.value.named(evoac.cli.flag_name, str) == (
         "--backend=brax is not allowed; expected one of gymnax, gymnasium"
     )
+
+
+def test_num_envs_sets_the_field_the_config_names():
+    from evoac.api import configure
+
+    for algo, overrides, field_name in (
+        ("a2c", {}, "episodes_per_update"),
+        ("a2c", {"mode": "nstep"}, "num_envs"),
+        ("ppo", {}, "num_envs"),
+        ("vanilla-eppo", {}, "num_envs"),
+        ("eppo", {}, "num_envs"),
+    ):
+        _, config = configure(algo, {}, overrides)
+        assert config.num_envs_field == field_name, algo
+    _, config = configure("es", {}, {})
+    assert not hasattr(config, "num_envs_field")

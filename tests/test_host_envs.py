@@ -187,7 +187,9 @@ def test_num_envs_sets_the_envs_side_by_side(capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["train", "es", "--num-envs", "4", "--quiet"])
     assert exit_info.value.code == 2
-    assert "--num-envs applies to a2c, ppo" in capsys.readouterr().err
+    assert "--num-envs applies to algorithms that step envs side by side" in (
+        capsys.readouterr().err
+    )
 
 
 @pytest.mark.slow

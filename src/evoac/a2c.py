@@ -1,4 +1,4 @@
-"""Episodic advantage actor-critic, as in the paper (section 2.1).
+"""Advantage actor-critic: the paper's episodic A2C (section 2.1), and SB3's n-step A2C.
 
 Each iteration samples `episodes_per_update` whole episodes from the current policy, computes
 discounted Monte-Carlo returns, uses `advantage = return - V(s)` (the value baseline has one
@@ -11,6 +11,16 @@ Choices where the paper is silent (all options): the actor has one hidden layer 
 units; losses average over the valid steps of the batch (not sums); advantages are not
 normalised; the actor and critic have separate Adam optimisers; no bootstrap at truncation
 (the paper's Monte-Carlo return), `bootstrap_truncation=True` adds gamma * V(s_T) there.
+
+`mode="nstep"` is A2C as Stable-Baselines3 runs it (`NStepA2C`): rollouts of `num_steps` steps
+of `num_envs` auto-resetting envs, bootstrapped GAE(gamma, gae_lambda) advantages (lambda 1:
+n-step returns), and one step of one optimiser over actor and critic (`actor_lr`; RMSprop as
+torch's with `optimizer="rmsprop"`, SB3's default) on
+
+    -mean[log pi(a|s) * A] + value_coef * mean[(R - V(s))^2] - entropy_coef * mean[entropy]
+
+with the gradient's global norm clipped at `max_grad_norm`. It shares PPO's rollout, GAE,
+observation and reward normalisation and gSDE (`evoac.ppo`).
 """
 
 from __future__ import annotations
@@ -33,14 +43,18 @@ from evoac.algorithm import (
     TRAIN_RETURN_MEAN,
     TRAIN_STEPS,
 )
-from evoac.config import option
+from evoac.config import FieldError, option
 from evoac.distributions import ActionSettings
 from evoac.envs import Trajectory, env_dims, rollout
 from evoac.exploration import ObsNormSettings
+from evoac.networks import InitSettings
+from evoac.ppo import PPO, PPOConfig, RunLengthSchedules
+
+OPTIMIZERS = ("adam", "rmsprop")
 
 
 @dataclass(frozen=True)
-class A2CConfig(ActionSettings, ObsNormSettings):
+class A2CConfig(ActionSettings, ObsNormSettings, InitSettings, RunLengthSchedules):
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     critic_hidden: tuple[int, ...] = option((10,), "critic hidden layer sizes (paper: 10)", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
@@ -59,6 +73,100 @@ class A2CConfig(ActionSettings, ObsNormSettings):
     normalize_advantages: bool = option(False, "standardise advantages within a batch")
     bootstrap_truncation: bool = option(False, "bootstrap V(s_T) when the time limit cuts")
     max_grad_norm: float = option(0.0, "global gradient-norm clip (0: no clip)", low=0.0)
+    mode: str = option(
+        "episodic",
+        "episodic: the paper's, whole episodes and Monte-Carlo returns; nstep: SB3's, rollouts "
+        "of num_envs x num_steps, GAE, one optimiser over actor and critic at actor_lr",
+        choices=("episodic", "nstep"),
+    )
+    num_envs: int = option(1, "nstep: environments stepped side by side (SB3's n_envs)", low=1)
+    num_steps: int = option(5, "nstep: steps of each environment per update (SB3's n_steps)", low=1)
+    gae_lambda: float = option(
+        1.0, "nstep: GAE lambda (1: n-step returns, SB3's)", low=0.0, high=1.0, batchable=True
+    )
+    optimizer: str = option(
+        "adam", "adam, or rmsprop as torch's (eps outside the root; SB3's A2C)", choices=OPTIMIZERS
+    )
+    rmsprop_alpha: float = option(
+        0.99, "optimizer=rmsprop: decay of the mean squared gradient (torch's alpha)", low=0.0,
+        high=1.0,
+    )  # fmt: skip
+    rmsprop_eps: float = option(
+        1e-5, "optimizer=rmsprop: added to the root mean square (SB3's rms_prop_eps)", low=0.0
+    )
+    anneal_lr: bool = option(False, "nstep: anneal actor_lr linearly to 0 (SB3's lin_X)")
+    anneal_iterations: int = option(
+        0, "anneal_lr: updates over which the rate falls to 0; 0: the run's budget", low=0
+    )
+    norm_reward: bool = option(
+        False,
+        "nstep: scale the update's rewards by the running std of each env's discounted return "
+        "(VecNormalize's norm_reward); returns reported stay raw",
+    )
+    reward_clip: float = option(
+        0.0, "norm_reward: clip scaled rewards to +-this (VecNormalize: 10; 0: none)", low=0.0
+    )
+
+    @property
+    def num_envs_field(self) -> str:
+        """The field `--num-envs` sets: episodes side by side, or nstep's envs."""
+        return "num_envs" if self.mode == "nstep" else "episodes_per_update"
+
+    def as_ppo(self) -> PPOConfig:
+        """The PPO config that runs this n-step A2C: one epoch of one minibatch, no clipping
+        (PPO's surrogate has A2C's gradient at ratio 1), the rollout settings carried over."""
+        shared = {f: getattr(self, f) for f in _SHARED_WITH_PPO}
+        return PPOConfig(
+            **shared,
+            learning_rate=self.actor_lr,
+            num_minibatches=1,
+            update_epochs=1,
+            norm_adv=self.normalize_advantages,
+            clip_vloss=False,
+            ent_coef=self.entropy_coef,
+            vf_coef=self.value_coef,
+        )
+
+
+NSTEP_ONLY = ("num_envs", "num_steps", "gae_lambda", "anneal_lr", "norm_reward", "reward_clip")
+"""A2C fields that only `mode="nstep"` reads (refused off their defaults in episodic mode)."""
+EPISODIC_ONLY = ("critic_lr", "episodes_per_update", "bootstrap_truncation")
+"""Fields that only the episodic mode reads (nstep: one optimiser, rollouts, bootstraps)."""
+_SHARED_WITH_PPO = (
+    "actor_hidden", "critic_hidden", "activation", "num_envs", "num_steps", "gamma",
+    "gae_lambda", "max_grad_norm", "anneal_lr", "anneal_iterations", "norm_reward",
+    "reward_clip", "ortho_init", "obs_norm", "obs_norm_clip", "log_std_init", "action_squash",
+    "use_sde", "sde_sample_freq",
+)  # fmt: skip
+
+
+def check_mode(config: A2CConfig) -> None:
+    """One-line `FieldError`s for a setting the config's mode (or optimiser) would ignore."""
+    defaults = A2CConfig()
+    unread = NSTEP_ONLY + ("use_sde",) if config.mode == "episodic" else EPISODIC_ONLY
+    for name in unread:
+        if getattr(config, name) != getattr(defaults, name):
+            other = "nstep" if config.mode == "episodic" else "episodic"
+            raise FieldError(
+                type(config), name, getattr(config, name),
+                f"applies only to {{mode}}={other}; this config's is {config.mode} (leave "
+                f"{{{name}}} at its default {getattr(defaults, name)!r})",
+            )  # fmt: skip
+    if config.optimizer != "rmsprop":
+        for name in ("rmsprop_alpha", "rmsprop_eps"):
+            if getattr(config, name) != getattr(defaults, name):
+                raise FieldError(
+                    type(config), name, getattr(config, name),
+                    "applies only to {optimizer}=rmsprop; this config's is "
+                    f"{config.optimizer}",
+                )  # fmt: skip
+
+
+def rmsprop(rate: Any, config: A2CConfig) -> optax.GradientTransformation:
+    """torch's RMSprop as SB3's A2C builds it: `g / (sqrt(v) + eps)`, `v` from 0."""
+    return optax.rmsprop(
+        rate, decay=config.rmsprop_alpha, eps=config.rmsprop_eps, eps_in_sqrt=False
+    )
 
 
 class A2CState(struct.PyTreeNode):
@@ -98,10 +206,20 @@ def discounted_returns(
 
 class A2C:
     """A2C learner (an `evoac.algorithm.Learner`): static settings here, all changing data in
-    `A2CState`; `step` is one update."""
+    `A2CState`; `step` is one update. `A2C(config, ...)` with `mode="nstep"` builds an
+    `NStepA2C`, so that `a2c` and the hybrids over it take either mode."""
 
     name: ClassVar[str] = "a2c"
     config_cls: ClassVar[type] = A2CConfig
+
+    def __new__(cls, config: A2CConfig, *args: Any) -> Any:
+        check_mode(config)
+        if config.mode == "nstep":
+            return NStepA2C(config, *args)
+        return super().__new__(cls)
+
+    def __getnewargs__(self) -> tuple:
+        return (self.config,)  # what `__new__` dispatches on, for copy and pickle
 
     def __init__(self, config: A2CConfig, env: Any, env_params: Any, horizon: int):
         self.config = config
@@ -120,9 +238,10 @@ class A2C:
         self.episode_sources = ("a2c_episode",)
 
     def _optimizer(self, lr: float) -> optax.GradientTransformation:
+        base = rmsprop(lr, self.config) if self.config.optimizer == "rmsprop" else optax.adam(lr)
         if self.config.max_grad_norm > 0:
-            return optax.chain(optax.clip_by_global_norm(self.config.max_grad_norm), optax.adam(lr))
-        return optax.adam(lr)
+            return optax.chain(optax.clip_by_global_norm(self.config.max_grad_norm), base)
+        return base
 
     def init(self, key: jax.Array) -> A2CState:
         actor_key, critic_key = jax.random.split(key)
@@ -250,3 +369,40 @@ class A2C:
             EXPLORE_FINAL_OBS: exploration.final_observations(batch.next_obs, batch.valid),
         }
         return state, metrics
+
+
+class NStepA2C(PPO):
+    """SB3's A2C (`mode="nstep"`, see the module docstring): PPO's rollout learner with one
+    epoch of one minibatch, A2C's loss and SB3's optimisers. `config` is the `PPOConfig` it
+    runs (`A2CConfig.as_ppo`), `a2c_config` the one it was given."""
+
+    name: ClassVar[str] = "a2c"
+    config_cls: ClassVar[type] = A2CConfig
+
+    def __init__(self, config: A2CConfig, env: Any, env_params: Any, horizon: int):
+        self.a2c_config = config
+        super().__init__(config.as_ppo(), env, env_params, horizon)
+        self.episode_sources = ("a2c_episode",)
+
+    def _base_optimizer(self, rate: Any) -> optax.GradientTransformation:
+        if self.a2c_config.optimizer == "rmsprop":
+            return rmsprop(rate, self.a2c_config)
+        return optax.adam(rate)
+
+    def loss(
+        self, params: dict, minibatch: dict, clip_coef: jax.Array | float | None = None
+    ) -> tuple[jax.Array, dict]:
+        """SB3's A2C loss on the rollout (`clip_coef` unused) and its parts."""
+        cfg = self.config
+        log_probs, entropy = self.actor_scores(
+            params["actor"], minibatch["obs"], minibatch["actions"]
+        )
+        advantages = minibatch["advantages"]
+        if cfg.norm_adv:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        policy_loss = -(advantages * log_probs).mean()
+        values = self.critic_batch(params["critic"], minibatch["obs"])[..., 0]
+        value_loss = ((minibatch["returns"] - values) ** 2).mean()  # SB3's mse, no 1/2
+        entropy = entropy.mean()
+        parts = {"policy": policy_loss, "value": value_loss, "entropy": entropy}
+        return policy_loss - cfg.ent_coef * entropy + cfg.vf_coef * value_loss, parts

@@ -34,8 +34,6 @@ NO_OPTION = ("algo", "seed_ids")
 """`RunConfig` fields with no option of their own: the ALGO argument; --seeds gives both a
 count (`num_seeds`) and a list (`seed_ids`)."""
 SEEDS_HELP = "; or a comma-separated list of seeds (0,5,9; one seed: 5,)"
-NUM_ENVS_FIELDS = {"a2c": "episodes_per_update", "ppo": "num_envs"}
-"""The config field `--num-envs` sets: the environments each seed steps side by side."""
 KEYWORD = inspect.Parameter.KEYWORD_ONLY
 
 
@@ -196,7 +194,8 @@ def train(
         int | None,
         typer.Option(
             help="environments each seed steps side by side (a gymnasium/ID env: copies on the "
-            "host): same as --set num_envs=N for ppo, --set episodes_per_update=N for a2c"
+            "host): --set of the field the algorithm's config names (num_envs for ppo, the E-PPOs "
+            "and a2c's nstep mode; episodes_per_update for episodic a2c)"
         ),
     ] = None,
     resume: Annotated[
@@ -249,16 +248,18 @@ def train(
                 f"{', '.join(_strategy_algorithms())}"
             )
         overrides["strategy"] = strategy
+    run_config, config = configure(algo, run, overrides)
     if num_envs is not None:
-        if algo not in NUM_ENVS_FIELDS:
+        # The config names the field, as its settings (a2c's mode) decide it.
+        field_name = getattr(config, "num_envs_field", None)
+        if field_name is None:
             raise EvoacError(
-                f"--num-envs applies to {', '.join(NUM_ENVS_FIELDS)}; {algo}'s episodes side by "
-                "side follow from its population"
+                f"--num-envs applies to algorithms that step envs side by side (a2c, ppo, the "
+                f"E-PPOs); {algo}'s episodes side by side follow from its population"
             )
         if num_envs < 1:
             raise EvoacError(f"--num-envs={num_envs} is out of range; expected >= 1")
-        overrides[NUM_ENVS_FIELDS[algo]] = num_envs
-    run_config, config = configure(algo, run, overrides)
+        run_config, config = configure(algo, run, overrides | {field_name: num_envs})
     if out is None:
         out = Path("runs") / f"{algo}-{_path_safe(run['env_id'])}-{datetime.now():%Y%m%d-%H%M%S}"
     if batch is not None:
