@@ -44,7 +44,9 @@ def fitness_of(population: jax.Array) -> jax.Array:
     return -jnp.sum((population - TARGET) ** 2, axis=-1)
 
 
-REQUIRED = ("paper", "open_es", "cma_es", "snes", "pgpe")
+REQUIRED = ("paper", "augmented_rs", "open_es", "cma_es", "snes", "pgpe")
+OWN = ("paper", "augmented_rs")
+"""evoac's own strategies; the others are evosax's, behind `EvosaxES`."""
 
 
 def run_strategy(name: str, strategy, key: jax.Array) -> dict:
@@ -101,7 +103,7 @@ def test_strategy_runs_inside_scan_and_maximises(name, selection, key):
         # A better candidate wins: the true fitness moves the mean up, its negation down.
         assert float(fitness_of(out["first_mean"])) > float(start)
         assert float(fitness_of(out["wrong_mean"])) < float(start)
-    if name != "paper":
+    if name not in OWN:
         # evosax minimises; the adapter negates, so evosax's best-so-far is our highest fitness.
         best = int(np.argmax(out["fitness"]))
         np.testing.assert_array_equal(out["best_solution"], out["population"][best])
@@ -159,7 +161,7 @@ def test_strategy_std_and_lr_override_the_tuned_defaults(key):
 def test_unknown_strategy_is_one_error_listing_the_valid_names():
     with pytest.raises(EvoacError, match="unknown strategy 'nope'.*open_es.*cma_es"):
         build("nope")
-    with pytest.raises(EvoacError, match="strategy='nope'.*expected one of paper, open_es"):
+    with pytest.raises(EvoacError, match="strategy='nope'.*expected one of paper, augmented_rs"):
         build_config("ea2c", overrides={"strategy": "nope"})
 
 
@@ -194,3 +196,23 @@ def test_clipup_takes_evosax_steps_without_its_deprecated_global_norm():
             warnings.simplefilter("error", DeprecationWarning)
             update_ours, state_ours = ours.update(grad, state_ours)
         np.testing.assert_array_equal(update_ours, update_theirs)
+
+
+def test_augmented_rs_steps_as_sb3_contribs_ars():
+    from evoac.strategies import AugmentedRandomSearch
+
+    ars = AugmentedRandomSearch(population_size=8, std=0.1, learning_rate=0.02, top=2)
+    state = ars.init(jax.random.PRNGKey(0), jnp.arange(5, dtype=jnp.float32))
+    population = ars.ask(jax.random.PRNGKey(1), state)
+    fitness = jnp.asarray([3.0, -1.0, 7.0, 0.5, 2.0, 4.0, -2.0, 1.0])
+    mean = np.asarray(state.mean)
+    deltas = (np.asarray(population[:4]) - mean) / 0.1  # sb3-contrib's `deltas`
+    np.testing.assert_allclose(np.asarray(population[4:]), mean - 0.1 * deltas, atol=1e-6)
+    plus, minus = np.asarray(fitness[:4]), np.asarray(fitness[4:])
+    top = np.argsort(-np.maximum(plus, minus))[:2]  # directions 2 (7) and 1 (4)
+    sd = np.concatenate([plus[top], minus[top]]).std(ddof=1)  # torch's std: n - 1
+    want = mean + 0.02 / (2 * sd + 1e-6) * ((plus - minus)[top] @ deltas[top])
+    got = ars.tell(jax.random.PRNGKey(2), state, population, fitness).mean
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5)
+    with pytest.raises(EvoacError, match="even population_size"):
+        AugmentedRandomSearch(population_size=7, std=0.1, learning_rate=0.02)

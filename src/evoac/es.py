@@ -59,6 +59,9 @@ class ESSettings(distributions.ActionSettings, PopulationSettings, ExplorationSe
     candidate_lanes: int = option(
         4, "lanes per seed the candidates' episodes take turns on (0: one each)", low=0
     )
+    ars_top: int = option(
+        0, "strategy augmented_rs: directions kept for the step (0: all; sb3's n_top)", low=0
+    )
 
 
 def selection_option(help: str) -> Any:
@@ -69,6 +72,7 @@ def selection_option(help: str) -> Any:
 @dataclass(frozen=True)
 class ESConfig(ESSettings):
     selection: str = selection_option("paper strategy: weighted combination or best candidate")
+    zero_init: bool = option(False, "the actor's parameters start at 0 (ARS's zero_policy)")
 
 
 class ESState(struct.PyTreeNode):
@@ -130,6 +134,7 @@ class ES:
                 antithetic=config.antithetic,
                 step_normalization=config.step_normalization,
                 keep_parent=config.keep_parent,
+                top_directions=config.ars_top,
             )
         self.strategy = strategy
         self.episodes_per_iteration = config.population_size
@@ -154,6 +159,8 @@ class ES:
         actor_key, strategy_key = jax.random.split(key)
         variables = networks.init_params(self.actor, actor_key, self.obs_dim)
         flat, _ = ravel_pytree(exploration.trainable(variables))
+        if self.config.zero_init:  # ARS's zero_policy
+            flat = jnp.zeros_like(flat)
         return ESState(
             strategy=self.strategy.init(strategy_key, flat),
             obs_stats=exploration.get_obs_stats(variables),

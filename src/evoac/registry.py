@@ -104,6 +104,16 @@ register(
 )
 register(
     AlgorithmEntry(
+        name="ars",
+        candidate_action_field="greedy_actions",
+        description="augmented random search as sb3-contrib runs it (Mania et al. 2018)",
+        config_cls=ESConfig,
+        build=ES,
+        generational=True,
+    )
+)
+register(
+    AlgorithmEntry(
         name="vanilla-ea2c",
         candidate_action_field="greedy_actions",
         description="vanilla E-A2C: one ES update, then one A2C update, each iteration (paper 3.1)",

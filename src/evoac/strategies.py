@@ -155,6 +155,44 @@ class BestES(GaussianES):
         )
 
 
+@dataclass(frozen=True)
+class AugmentedRandomSearch(GaussianES):
+    """ARS (Mania et al. 2018) as sb3-contrib's `ARS` runs it: `population_size / 2` directions
+    `delta`, each evaluated at `mean + std * delta` and `mean - std * delta` (the antithetic
+    halves of `gaussian_noise`); the `top` directions by `max(r+, r-)` step the mean by
+    `learning_rate / (top * sd + 1e-6) * sum((r+ - r-) * delta)`, `sd` the standard deviation
+    (n - 1) of their 2 * top returns. `top` 0 keeps every direction.
+    """
+
+    learning_rate: float
+    top: int = 0
+    antithetic: bool = True
+
+    def __post_init__(self) -> None:
+        if self.population_size % 2:
+            raise EvoacError(
+                f"strategy augmented_rs needs an even population_size (pairs +-delta); got "
+                f"{self.population_size}"
+            )
+        if self.top > self.population_size // 2:
+            raise EvoacError(
+                f"ars_top={self.top} exceeds the {self.population_size // 2} directions of "
+                f"population_size={self.population_size}; use at most that, or 0 for all"
+            )
+
+    def tell(
+        self, key: jax.Array, state: PaperESState, population: jax.Array, fitness: jax.Array
+    ) -> PaperESState:
+        directions = self.population_size // 2
+        top = self.top or directions
+        deltas = (population[:directions] - state.mean) / self.std
+        plus, minus = fitness[:directions], fitness[directions:]
+        best = jnp.argsort(-jnp.maximum(plus, minus))[:top]
+        spread = jnp.concatenate([plus[best], minus[best]]).std(ddof=1)
+        step = self.learning_rate / (top * spread + 1e-6) * ((plus - minus)[best] @ deltas[best])
+        return state.replace(mean=state.mean + step, parent_fitness=fitness.mean())
+
+
 def clipup(
     learning_rate: float, max_velocity: float, momentum: float = 0.9, eps: float = 1e-8
 ) -> optax.GradientTransformation:
@@ -330,6 +368,8 @@ def _describe_evosax(spec: EvosaxSpec) -> str:
 STRATEGY_DESCRIPTIONS: dict[str, str] = {
     "paper": "the paper's: weighted or best candidate (es: selection, vanilla-ea2c: es_update), "
     "ea2c: best member plus noisy copies",
+    "augmented_rs": "ARS as sb3-contrib's: +-delta pairs, the top ars_top by max(r+, r-), step "
+    "lr / (top * std of their returns) [noise_std, learning_rate]",
 } | {name: _describe_evosax(spec) for name, spec in EVOSAX_STRATEGIES.items()}
 
 
@@ -351,12 +391,16 @@ def make_strategy(
     keep_parent: bool = False,
     strategy_std: float | None = None,
     strategy_lr: float | None = None,
+    top_directions: int = 0,
 ) -> Strategy:
     """Build the strategy called `name`; `paper` picks weighted or best by `selection`.
 
-    `std` and `learning_rate` are the paper strategy's; an evosax strategy uses `strategy_std`
-    and `strategy_lr`, or its tuned defaults from `EVOSAX_STRATEGIES` where those are None.
+    `std` and `learning_rate` are the paper strategy's and `augmented_rs`'s (with
+    `top_directions`); an evosax strategy uses `strategy_std` and `strategy_lr`, or its tuned
+    defaults from `EVOSAX_STRATEGIES` where those are None.
     """
+    if name == "augmented_rs":
+        return AugmentedRandomSearch(population_size, std, learning_rate, top_directions)
     if name == "paper":
         if selection == "best":
             return BestES(population_size, std, antithetic, keep_parent)
