@@ -19,3 +19,17 @@ def test_first_hit_in_90_percent_of_16_seeds(algo):
         assert entry["train_episodes"] == entry["iterations"] * summary["episodes_per_iteration"]
         if entry["first_hit_episodes"] is not None:
             assert entry["first_hit_episodes"] <= entry["train_episodes"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("algo", "steps"), [("a2c", 100_000), ("ars", 50_000)])
+def test_rlzoo_presets_solve_cartpole_v1_in_every_one_of_4_seeds(algo, steps):
+    """SB3's n-step A2C and sb3-contrib's ARS with rl-zoo's settings (a2c at a fifth of
+    rl-zoo's 500k steps: 4 of 4 seeds solved by then here, and so did SB3's seed 0)."""
+    from evoac.api import configure
+
+    settings = {"env_id": "CartPole-v1", "preset": "rlzoo", "num_seeds": 4, "max_episodes": 0,
+                "max_steps": steps, "eval_episodes": 20}  # fmt: skip
+    run, config = configure(algo, settings)
+    summary = train(run, config, progress=False)
+    assert summary["aggregate"]["solved_rate"] == 1.0, summary["per_seed"]
