@@ -73,6 +73,23 @@ BAD_INPUTS = {
         ["ppo", "--env", "Pendulum-v1", "--max-steps", "100"],
         ["--max-steps=100", "below one iteration of ppo", "at least 2048"],
     ),
+    "sde-on-discrete": (
+        ["ppo", "--set", "use_sde=true"],
+        ["--set use_sde=True", "applies only to continuous action spaces"],
+    ),
+    "malformed-schedule": (
+        ["ppo", "--set", "anneal_clip=lin_abc"],
+        ["--set anneal_clip", "lin_abc"],
+    ),
+    "rmsprop-without-rmsprop": (
+        ["a2c", "--set", "rmsprop_alpha=0.9"],
+        ["--set rmsprop_alpha=0.9", "applies only to --set optimizer=rmsprop"],
+    ),
+    "rmsprop-on-ppo": (["ppo", "--set", "rmsprop_eps=0.1"], ["--set rmsprop_eps", "not a field"]),
+    "rlzoo-elsewhere": (
+        ["ppo", "--env", "brax/hopper", "--preset", "rlzoo"],
+        ["--preset rlzoo of ppo has no settings for env 'brax/hopper'", "MountainCar-v0"],
+    ),
 }
 NO_FIELD_NAMES = ("num_seeds", "seed_ids", "max_episodes", "seed_group", "eval_episodes", "(")
 """What no error line of `evoac train` shows: internal field names, Python tuples."""
@@ -234,7 +251,7 @@ def check_bad_input(cli, name, result):
     expected = BAD_INPUTS[name][1] if name in BAD_INPUTS else ["a-regular-file", "not writable"]
     for text in expected:
         assert text in lines[0], (text, lines[0])
-    if name in BAD_INPUTS and name not in ("unknown-field", "too-many-devices"):
+    if name in BAD_INPUTS and name not in ("unknown-field", "too-many-devices", "sde-on-discrete"):
         assert not any(text in lines[0] for text in NO_FIELD_NAMES), lines[0]
     if name != "unwritable-out":
         assert not (cli["tmp"] / name).exists(), "a bad run must not create its --out"
