@@ -84,7 +84,8 @@ def train_cell(algo: str, env: str, budget: int, seeds: int, out: Path) -> None:
     from evoac.envs import make_env
     from evoac.registry import get_entry
 
-    if (out / "summary.json").exists():
+    done = out / "summary.json"
+    if done.exists() and len(json.loads(done.read_text())["per_seed"]) >= seeds:
         print(f"{algo} {env}: done ({out})")
         return
     settings = {
@@ -99,7 +100,8 @@ def train_cell(algo: str, env: str, budget: int, seeds: int, out: Path) -> None:
     # Evaluate after the whole iterations that can spend budget / MARKS steps, at most.
     iterations = max(1, budget // MARKS // step_bounds(algorithm, spec.horizon)[1])
     every = iterations * algorithm.episodes_per_iteration
-    train_configured(dataclasses.replace(run, eval_every=every), config, out, progress=True)
+    run = dataclasses.replace(run, eval_every=every)
+    train_configured(run, config, out, progress=True, overwrite=done.exists())
 
 
 def evoac_results(run_dir: Path, budget: int) -> dict | None:
@@ -204,9 +206,13 @@ def describe(cell: dict | None, budget: int) -> list[str]:
     ]
 
 
+SB3_SEEDS = 3
+"""SB3 seeds a cell needs before its target is judged (5 where a run takes under 10 minutes)."""
+
+
 def verdict(evoac: dict | None, sb3: dict | None, published: dict, margin: float) -> str:
-    if evoac is None or sb3 is None:
-        return "pending"
+    if evoac is None or sb3 is None or sb3["n"] < SB3_SEEDS:
+        return "pending (SB3 seeds still running)" if sb3 else "pending"
     misses = []
     if evoac["median"] < sb3["median"] - margin:
         misses.append(f"median {fmt(evoac['median'])} < SB3's {fmt(sb3['median'])} - {margin:.1f}")
@@ -234,7 +240,7 @@ def table(runs: Path, out: Path, only: list[tuple[str, str, dict]]) -> str:
         "`benchmark.md`, one trained agent, mean +- std over its evaluation episodes.",
         "",
         "| algo | env | budget | rl-zoo | margin | side | seeds | final mean | final median | "
-        "solved | steps to solved | target |",
+        "solved (final) | steps to the first solving mark | target |",
         "|---|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---|",
     ]
     for algo, env, entry in only:

@@ -1,8 +1,11 @@
-"""Proximal policy optimisation (Schulman et al. 2017), as CleanRL's `ppo.py` runs it.
+"""Proximal policy optimisation (Schulman et al. 2017), as CleanRL's `ppo.py` runs it but for
+its orthogonal initialisation, which `ortho_init` adds (off by default, so that the `cleanrl`
+preset's results stay those reported; the `rlzoo` presets turn it on).
 
 An iteration is one rollout of `num_envs` environments for `num_steps` steps each, then
 `update_epochs` passes over the batch in `num_minibatches` shuffled minibatches, each one Adam
-step (global gradient-norm clip, optionally a linearly annealed learning rate) on
+step (global gradient-norm clip, optionally a learning rate and a clip range annealed linearly
+to 0 over `anneal_iterations`, 0: the run's, as SB3's `lin_X` schedules) on
 
     policy:  mean[max(-A * ratio, -A * clip(ratio, 1 - clip_coef, 1 + clip_coef))]
     value:   vf_coef * 0.5 * mean[(V(s) - R)^2]      (clipped around the old V: clip_vloss)
