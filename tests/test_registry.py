@@ -82,3 +82,25 @@ def test_the_default_budget_and_preset_follow_the_env_and_named_ones_win():
     assert (run.preset, run.max_episodes) == ("paper", 300)
     run, _ = configure("a2c", {"env_id": "CartPole-v0"})
     assert (run.preset, run.max_episodes) == ("paper", 1000)
+
+
+def test_a_preset_resolves_to_its_envs_entry_and_refuses_envs_it_does_not_cover():
+    from evoac.registry import default_budget, preset_entry
+
+    assert build_config("ppo", "rlzoo", env_id="CartPole-v0").num_steps == 32  # CartPole-v1's
+    assert build_config("ppo", "rlzoo", env_id="gymnasium/Acrobot-v1").num_steps == 256
+    assert default_budget("ppo", "rlzoo", "MountainCar-v0") == (0, 1_000_000)
+    assert "hyperparams/ppo.yml @ 22e3ff2" in preset_entry("ppo", "rlzoo", "Pendulum-v1").source
+    with pytest.raises(EvoacError, match="--preset rlzoo of a2c has no settings for env 'brax/"):
+        build_config("a2c", "rlzoo", env_id="brax/hopper")
+    # An entry that extends another preset takes its values for the same env, then its own.
+    pendulum = build_config("eppo", "pendulum")
+    assert (pendulum.num_steps, pendulum.population_size) == (512, 4)
+
+
+def test_an_algorithm_registered_without_a_preset_file_has_its_defaults_as_paper(tmp_path):
+    from evoac.presets import load
+
+    book = load("my-own-algo", tmp_path / "none.toml")
+    entry = book.entry("paper", "CartPole-v1")
+    assert entry.values == {} and entry.max_episodes == 1000 and book.default_preset("x") == "paper"

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from evoac import presets
@@ -47,10 +48,14 @@ class AlgorithmEntry:
     are real envs: an algorithm that copies env states (eppo's members continue their
     parent's rollouts) cannot."""
 
+    preset_path: Path | None = None
+    """Its presets' file (`evoac.presets` gives the format); None: `evoac/presets/NAME.toml`,
+    or, where there is none, the config's defaults as its one preset, `paper`."""
+
     @property
     def book(self) -> PresetBook:
-        """Its presets, from `evoac/presets/NAME.toml`."""
-        return presets.load(self.name)
+        """Its presets (`preset_path`)."""
+        return presets.load(self.name, self.preset_path)
 
     @property
     def presets(self) -> dict[str, dict[str, PresetEntry]]:

@@ -15,6 +15,8 @@ fields it sets, where they come from and the run's default budget:
 
 An env is matched by its id (a `gymnasium/ID` env as `ID`), then the longest `prefix*` key, then
 `*`. A preset with no entry for an env is refused there in one line naming the envs it covers.
+An algorithm registered without a file (your own, `AlgorithmEntry(preset_path=None)` and none
+in this folder) has one preset, `paper`: its config's defaults, 1,000 episodes.
 """
 
 from __future__ import annotations
@@ -111,11 +113,18 @@ class PresetBook:
         return self.defaults[match_key(self.defaults, env_id) or ANY_ENV]
 
 
+DEFAULTS_ONLY = {
+    "budget": {"max_episodes": 1000},
+    "paper": {"*": {"source": "the config's defaults"}},
+}
+"""The presets of an algorithm that has no file."""
+
+
 @functools.cache
-def load(algo: str) -> PresetBook:
-    """The presets of `algo` from `presets/ALGO.toml` (extends resolved)."""
-    path = PRESET_DIR / f"{algo}.toml"
-    data = tomllib.loads(path.read_text())
+def load(algo: str, path: Path | None = None) -> PresetBook:
+    """The presets of `algo` from `path` (default `presets/ALGO.toml`; extends resolved)."""
+    path = path or PRESET_DIR / f"{algo}.toml"
+    data = tomllib.loads(path.read_text()) if path.exists() else DEFAULTS_ONLY
     budget = data.get("budget", {})
     presets: dict[str, dict[str, PresetEntry]] = {}
     for name, by_env in data.items():
