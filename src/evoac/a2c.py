@@ -46,7 +46,7 @@ from evoac.algorithm import (
 from evoac.config import FieldError, option
 from evoac.distributions import ActionSettings
 from evoac.envs import Trajectory, env_dims, rollout
-from evoac.exploration import ObsNormSettings
+from evoac.exploration import ObsNormSettings, RewardNormSettings
 from evoac.networks import InitSettings
 from evoac.ppo import PPO, PPOConfig, RunLengthSchedules
 
@@ -54,7 +54,9 @@ OPTIMIZERS = ("adam", "rmsprop")
 
 
 @dataclass(frozen=True)
-class A2CConfig(ActionSettings, ObsNormSettings, InitSettings, RunLengthSchedules):
+class A2CConfig(
+    ActionSettings, ObsNormSettings, RewardNormSettings, InitSettings, RunLengthSchedules
+):
     actor_hidden: tuple[int, ...] = option((32,), "actor hidden layer sizes", low=1)
     critic_hidden: tuple[int, ...] = option((10,), "critic hidden layer sizes (paper: 10)", low=1)
     activation: str = option("relu", "hidden activation", choices=("relu", "tanh"))
@@ -97,14 +99,6 @@ class A2CConfig(ActionSettings, ObsNormSettings, InitSettings, RunLengthSchedule
     anneal_lr: bool = option(False, "nstep: anneal actor_lr linearly to 0 (SB3's lin_X)")
     anneal_iterations: int = option(
         0, "anneal_lr: updates over which the rate falls to 0; 0: the run's budget", low=0
-    )
-    norm_reward: bool = option(
-        False,
-        "nstep: scale the update's rewards by the running std of each env's discounted return "
-        "(VecNormalize's norm_reward); returns reported stay raw",
-    )
-    reward_clip: float = option(
-        0.0, "norm_reward: clip scaled rewards to +-this (VecNormalize: 10; 0: none)", low=0.0
     )
 
     @property

@@ -54,6 +54,20 @@ class ObsNormSettings:
 
 
 @dataclass(frozen=True)
+class RewardNormSettings:
+    """Reward normalisation of the rollout learners (ppo, a2c's nstep mode)."""
+
+    norm_reward: bool = option(
+        False,
+        "scale the update's rewards by the running std of each env's discounted return "
+        "(VecNormalize's norm_reward); returns reported stay raw",
+    )
+    reward_clip: float = option(
+        0.0, "norm_reward: clip scaled rewards to +-this (VecNormalize: 10; 0: none)", low=0.0
+    )
+
+
+@dataclass(frozen=True)
 class NoveltySettings:
     novelty_weight: float = option(
         0.0, "novelty search: weight of the novelty rank in the fitness (0: off)", low=0.0, high=1.0

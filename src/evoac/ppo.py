@@ -56,7 +56,7 @@ from evoac.algorithm import (
 from evoac.config import FieldError, option
 from evoac.distributions import ActionSettings
 from evoac.envs import env_dims
-from evoac.exploration import ObsNormSettings
+from evoac.exploration import ObsNormSettings, RewardNormSettings
 from evoac.networks import InitSettings
 
 NO_RETURN = float(jnp.finfo(jnp.float32).min)
@@ -83,7 +83,9 @@ class RunLengthSchedules:
 
 
 @dataclass(frozen=True)
-class PPOConfig(ActionSettings, ObsNormSettings, InitSettings, RunLengthSchedules):
+class PPOConfig(
+    ActionSettings, ObsNormSettings, RewardNormSettings, InitSettings, RunLengthSchedules
+):
     actor_hidden: tuple[int, ...] = option((64, 64), "actor hidden layer sizes", low=1)
     critic_hidden: tuple[int, ...] = option((64, 64), "critic hidden layer sizes", low=1)
     activation: str = option("tanh", "hidden activation", choices=("relu", "tanh"))
@@ -114,14 +116,6 @@ class PPOConfig(ActionSettings, ObsNormSettings, InitSettings, RunLengthSchedule
     ent_coef: float = option(0.01, "weight of the entropy bonus", low=0.0, batchable=True)
     vf_coef: float = option(0.5, "weight of the value loss", low=0.0, low_open=True, batchable=True)
     max_grad_norm: float = option(0.5, "global gradient-norm clip (0: no clip)", low=0.0)
-    norm_reward: bool = option(
-        False,
-        "scale the update's rewards by the running std of each env's discounted return "
-        "(Gymnasium's NormalizeReward); returns reported stay raw",
-    )
-    reward_clip: float = option(
-        0.0, "norm_reward: clip scaled rewards to +-this (SB3's VecNormalize: 10; 0: none)", low=0.0
-    )
 
     @property
     def num_envs_field(self) -> str:
