@@ -48,9 +48,13 @@ def batched(tmp_path_factory, configs):
 def test_every_batchable_field_traces(algo):
     """Each algorithm's step and init run with all its batchable fields traced at once (a
     field used in Python control flow or numpy would fail here)."""
-    fields = batchable_fields(algo)
-    assert fields, f"{algo} has no batchable field"
+    from evoac.a2c import NSTEP_ONLY
+
     base = build_config(algo)
+    fields = batchable_fields(algo)
+    if getattr(base, "mode", None) == "episodic":  # a2c's rollout fields: its nstep mode's
+        fields -= set(NSTEP_ONLY)
+    assert fields, f"{algo} has no batchable field"
     other = dataclasses.replace(base, **{f: getattr(base, f) / 2 + 1e-3 for f in fields})
     run = RunConfig(algo=algo, num_seeds=1, max_episodes=1000, eval_every=1000)
     batch = BatchedTrainer(run, [base, other])

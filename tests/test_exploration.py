@@ -179,7 +179,7 @@ def test_normalising_networks_init_the_same_params_and_stop_gradients():
 def test_exploration_is_off_by_default_and_adds_no_state_then():
     for name, entry in ALGORITHMS.items():
         for preset in entry.presets:
-            if preset in ("mountaincar", "brax"):  # envs whose presets normalise observations
+            if preset in ("mountaincar", "brax", "rlzoo"):  # presets that normalise observations
                 continue
             config = build_config(name, preset)
             assert not getattr(config, "obs_norm", False), (name, preset)

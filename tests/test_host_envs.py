@@ -55,7 +55,11 @@ def fresh_counter():
 
 
 def small_config(algo: str):
+    from evoac.a2c import NSTEP_ONLY
+
     fields = {f.name for f in dataclasses.fields(get_entry(algo).config_cls)}
+    if "mode" in fields:  # an A2C learner in its episodic mode reads no rollout fields
+        fields -= set(NSTEP_ONLY)
     return build_config(algo, overrides={k: v for k, v in SMALL.items() if k in fields})
 
 
