@@ -337,9 +337,7 @@ class EPPOConfig(EvolutionarySettings, PPOConfig):
         1, "PPO iterations (rollout + update epochs) of every member per generation", low=1
     )
 
-    @property
-    def updates_per_iteration(self) -> int:
-        return self.ppo_updates
+    updates_per_iteration = property(lambda self: self.ppo_updates)  # for `for_run`
 
     def member_updates(self, episodes_per_update: int) -> int:
         return self.ppo_updates

@@ -118,9 +118,10 @@ class Trainer(Program):
                 f"{', '.join(missing_members(algorithm, Algorithm))}"
             )
         plan = Plan.make(run, algorithm, spec)
-        if run_length and run_length(algo_config, plan.total_iterations) != algo_config:
-            self.algo_config = run_length(algo_config, plan.total_iterations)
-            algorithm = self.entry.build(self.algo_config, env, env_params, spec.horizon)
+        resolved = run_length(algo_config, plan.total_iterations) if run_length else algo_config
+        if resolved != algo_config:
+            self.algo_config = resolved
+            algorithm = self.entry.build(resolved, env, env_params, spec.horizon)
         super().__init__(run, env, env_params, spec, algorithm, plan)
         self.compiled_ahead_s = 0.0  # see `compile`
         self.init_compile_s = 0.0  # see `initial_carries`
