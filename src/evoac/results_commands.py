@@ -20,8 +20,8 @@ def reproduce(
     preset: Annotated[
         str | None,
         typer.Option(
-            help="preset(s) of every algorithm, comma-separated: paper, tuned, mountaincar "
-            "[paper; on MountainCar-v0 paper,mountaincar]"
+            help="preset(s) of every algorithm, comma-separated: paper, tuned, mountaincar, "
+            "rlzoo [CartPole-v0 paper,rlzoo; MountainCar-v0 paper,mountaincar,rlzoo; else paper]"
         ),
     ] = None,
     algos: Annotated[
@@ -30,8 +30,8 @@ def reproduce(
     max_episodes: Annotated[
         int | None,
         typer.Option(
-            help="training-episode budget every algorithm shares [CartPole-v0 10000, "
-            "MountainCar-v0 5000, else 10000]"
+            help="training-episode budget every preset counted in episodes shares "
+            "[CartPole-v0 10000, MountainCar-v0 5000, else 10000]"
         ),
     ] = None,
     variants: Annotated[
@@ -52,7 +52,13 @@ def reproduce(
         str | None, typer.Option(help="a suite instead (eppo): its algorithms, envs and budgets")
     ] = None,
     envs: Annotated[str | None, typer.Option(help="--suite: only these envs, a,b,...")] = None,
-    max_steps: Annotated[int | None, typer.Option(help="--suite: env steps per seed")] = None,
+    max_steps: Annotated[
+        int | None,
+        typer.Option(
+            help="env steps per seed: a suite's, or the runs of presets counted in steps "
+            "(rlzoo) [the preset's]"
+        ),
+    ] = None,
 ) -> None:
     """Train the paper's five systems (or a --suite); write tables, comparisons and figures."""
     from evoac.envs import EvoacError
@@ -70,13 +76,13 @@ def reproduce(
         paths = run_suite(suite, out, envs, seeds, max_steps, not quiet, overwrite)
         print((out / "suite.md").read_text() + f"figures and tables: {out} ({len(paths)} files)")
         return
-    if envs is not None or max_steps is not None:
-        raise EvoacError("--envs and --max-steps go with --suite; without one, use --env")
+    if envs is not None:
+        raise EvoacError("--envs goes with --suite; without one, use --env")
     names = [a.strip() for a in algos.split(",") if a.strip()]
     chosen = [v.strip() for v in variants.split(",") if v.strip()]
     paths = run_reproduce(
         env, seeds or 100, out, preset, names, max_episodes, early_stop=early_stop,
-        progress=not quiet, overwrite=overwrite, variants=chosen,
+        progress=not quiet, overwrite=overwrite, variants=chosen, max_steps=max_steps,
     )  # fmt: skip
     print((out / "table.md").read_text())
     print(f"figures and tables: {out} ({len(paths)} files)")
@@ -102,8 +108,7 @@ def plot(
         print(f"wrote {len(paths)} files to {out}")
         return
     if len(run_dirs) == 1 and sweep.is_sweep_dir(run_dirs[0]):
-        trials, rank_by = sweep.load_sweep(run_dirs[0])
-        paths = sweep.write_report(trials, run_dirs[0], out, rank_by)
+        paths = sweep.write_sweep_report(run_dirs[0], out)
         print(f"wrote {len(paths)} files to {out}")
         return
     expanded: list[Path] = []

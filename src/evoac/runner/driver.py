@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,9 @@ from evoac.runner.program import SeedCarry
 from evoac.runner.progress import RunProgress
 from evoac.runner.summary import build_summary
 
+StopRule = Callable[[History], bool]
+"""`train`'s `stop_when`: the run's history so far -> whether to end the run now."""
+
 
 def train(
     run: RunConfig,
@@ -35,18 +39,29 @@ def train(
     overwrite: bool = False,
     resume: bool = False,
     log: LogSettings | None = None,
+    stop_when: StopRule | None = None,
 ) -> dict:
     """Train `run.num_seeds` seeds; write the results into `out` if given; return the summary.
 
     An `out` holding another run is refused unless `overwrite` (replace it) or `resume`
     (continue it when its settings are these; a finished one is returned as it is). `log`
     also writes per-iteration metrics to TensorBoard or W&B (`runner.loggers`) in `out`.
+    `stop_when(history)`, asked after each chunk is recorded, ends the run there when true (a
+    tuner's pruner): the run is left unfinished (checkpoint and summary.partial.json, no
+    summary.json) and its partial summary returned, `"stopped": true`.
     Everything is validated before anything is written.
     """
     start = time.perf_counter()
     trainer = _trainer(run, algo_config)
     return run_trainer(
-        trainer, out, progress, overwrite=overwrite, resume=resume, start=start, log=log
+        trainer,
+        out,
+        progress,
+        overwrite=overwrite,
+        resume=resume,
+        start=start,
+        log=log,
+        stop_when=stop_when,
     )
 
 
@@ -81,6 +96,7 @@ def run_trainer(
     resume: bool = False,
     start: float | None = None,
     log: LogSettings | None = None,
+    stop_when: StopRule | None = None,
 ) -> dict:
     """`train` for a `Trainer` built by the caller (e.g. a subclass); same arguments."""
     start = time.perf_counter() if start is None else start
@@ -91,7 +107,7 @@ def run_trainer(
         log.check(out)
         record["logging"] = log.to_record()  # so that --resume logs on (not a setting)
     if out is None:
-        return _execute(trainer, None, record, progress, start)
+        return _execute(trainer, None, record, progress, start, stop_when=stop_when)
     out = Path(out)
     if resume and rundir.existing_run_files(out):
         with rundir.lock_run_dir(out, "--out"):
@@ -104,7 +120,9 @@ def run_trainer(
             if status.finished:
                 return status.summary
             kept = status.record | {k: v for k, v in record.items() if k == "logging"}
-            return _execute(trainer, out, kept, progress, start, from_checkpoint=True)
+            return _execute(
+                trainer, out, kept, progress, start, from_checkpoint=True, stop_when=stop_when
+            )
     rundir.check_out_dir(out, overwrite)
     rundir.prepare_out_dir(out)
     with rundir.lock_run_dir(out, "--out"):
@@ -112,7 +130,7 @@ def run_trainer(
             (out / name).unlink(missing_ok=True)
         rundir.remove_stale_temps(out)
         rundir.atomic_write(out / "config.json", json.dumps(record, indent=2))
-        return _execute(trainer, out, record, progress, start)
+        return _execute(trainer, out, record, progress, start, stop_when=stop_when)
 
 
 def resume(out: Path, progress: Any = True) -> dict:
@@ -155,11 +173,14 @@ def _run_chunks(
     start: float,
     from_checkpoint: bool = False,
     files: dict[str, bytes | str] | None = None,
+    stop_when: StopRule | None = None,
 ) -> dict:
     """Run the chunks from the checkpoint in `out` (if `from_checkpoint`) or from the start;
-    with `files`, put there what a run directory would hold at the end (`train_in_memory`)."""
+    with `files`, put there what a run directory would hold at the end (`train_in_memory`);
+    `stop_when` as `train`'s."""
     digest = rundir.config_digest(record)
     history, carries, next_block = History(), None, 0
+    stopped = False
     elapsed_before, compile_s, resumes = 0.0, 0.0, 0
     if from_checkpoint:
         checkpoint = rundir.load_checkpoint(out, trainer, digest)
@@ -172,7 +193,9 @@ def _run_chunks(
         rundir.remove_stale_temps(out)
 
     def pending() -> bool:
-        return next_block < trainer.total_blocks and bool(trainer.training_on_host(carries).any())
+        if stopped or next_block >= trainer.total_blocks:
+            return False
+        return bool(trainer.training_on_host(carries).any())
 
     compiled = None
     curves = CurvesFile(trainer.entry.generational)
@@ -204,7 +227,7 @@ def _run_chunks(
         def record_chunk(
             out_chunk: dict, snapshot: SeedCarry | None, block: int, elapsed: float
         ) -> None:
-            nonlocal logged_until
+            nonlocal logged_until, stopped
             rows = history.add_chunk(
                 trainer.seeds, out_chunk, trainer.spec.threshold, trainer.episode_sources
             )
@@ -220,6 +243,8 @@ def _run_chunks(
                 rundir.save_progress(out, curves, history, partial | {"resumes": resumes})
             if snapshot is not None:
                 bar.update(trainer, snapshot, history)
+            if stop_when is not None and not stopped and block < trainer.total_blocks:
+                stopped = bool(stop_when(history))
 
         # Each chunk is recorded (history, checkpoint, progress) while the next one runs, so
         # the host's work does not leave the devices idle. The next call donates the carries:
@@ -250,6 +275,9 @@ def _run_chunks(
         if finished is not None:
             record_chunk(*finished)
     wall = elapsed_before + time.perf_counter() - start
+    if stopped:
+        partial = partial_summary(trainer, carries, history, next_block, wall, compile_s)
+        return partial | {"resumes": resumes, "stopped": True}
     if files is not None:  # the last checkpoint, as a run directory keeps it (before the solves)
         host = jax.tree.map(lambda x: np.array(rundir.to_host(x)), carries)
         files[rundir.CHECKPOINT_FILE] = rundir.checkpoint_bytes(

@@ -3,6 +3,7 @@
     spec        the spec (TOML, YAML or flags) and the `Trial`s it expands to
     executors   `run_group` (trials one after the other) and the local and Ray executors
     report      sweep.csv, best.md, figures
+    tune        `--sampler tpe`: optuna's TPE and pruners, one trial at a time
     driver      `sweep`, `sweep_resume`: a spec into a sweep directory, and its report
     command     the `evoac sweep` command
 
@@ -29,6 +30,7 @@ _LAZY = {
     "load_sweep": "evoac.sweep.driver",
     "read_spec": "evoac.sweep.spec",
     "write_report": "evoac.sweep.report",
+    "write_sweep_report": "evoac.sweep.driver",
     "run_group": "evoac.sweep.executors",
     "spec_from_flags": "evoac.sweep.spec",
     "sweep": "evoac.sweep.driver",

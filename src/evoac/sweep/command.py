@@ -48,6 +48,30 @@ def sweep(
         typer.Option("--range", help="field=LOW:HIGH or field=LOW:HIGH:log, for --sample"),
     ] = None,
     sample_seed: Annotated[int | None, typer.Option(help="seed of the random points [0]")] = None,
+    sampler: Annotated[
+        str | None,
+        typer.Option(
+            metavar="random|tpe",
+            help="how --sample draws its points: at random up front, or one at a time by "
+            "optuna's TPE from the results so far (needs the tune extra) [random]",
+        ),
+    ] = None,
+    pruner: Annotated[
+        str | None,
+        typer.Option(
+            metavar="none|median|halving",
+            help="tpe: end a trial at an evaluation where it trails the others (optuna's "
+            "MedianPruner or SuccessiveHalvingPruner) [none]",
+        ),
+    ] = None,
+    objective: Annotated[
+        str | None,
+        typer.Option(
+            metavar="final_return|mean_eval_return",
+            help="tpe: what it maximises, over the seeds: the last evaluation's return, or "
+            "the mean over all evaluations [final_return]",
+        ),
+    ] = None,
     seed_block: Annotated[
         int | None,
         typer.Option(help="seeds per trial: --seeds 100 --seed-block 50 makes 2 trials [all]"),
@@ -127,6 +151,7 @@ def sweep(
         return
     spec = sweeps.read_spec(spec_file) if spec_file is not None else {}
     keys = {"sample": sample, "sample_seed": sample_seed, "seed_block": seed_block}
+    keys |= {"sampler": sampler, "pruner": pruner, "objective": objective}
     keys["rank_by"] = rank_by
     keys["batch"] = batch
     keys |= {SPEC_FLAGS.get(n, n): v for n, v in run.items() if n in given}

@@ -64,6 +64,8 @@ def sweep(
     """
     how = _Executor(executor, workers, ray_address, cpus_per_trial)
     spec = check_spec(spec)
+    if spec.get("sampler") == "tpe":
+        return _tune(spec, Path(out), how, echo)
     rank_by = check_rank_by(spec.get("rank_by", DEFAULT_RANK_BY))
     trials = expand(spec)
     plan_groups(trials, spec.get("batch", False))  # a batch that cannot be: refused now
@@ -98,9 +100,44 @@ def sweep_resume(
     how = _Executor(executor, workers, ray_address, cpus_per_trial)
     sweep_dir = Path(sweep_dir)
     record = _read_record(sweep_dir, "--resume")
+    if record["spec"].get("sampler") == "tpe":
+        return _tune(record["spec"], sweep_dir, how, echo, record)
     trials = [Trial.from_record(t) for t in record["trials"]]
     rank_by = record["spec"].get("rank_by", DEFAULT_RANK_BY)
     return _run(sweep_dir, trials, rank_by, how, echo, batch=record["spec"].get("batch", False))
+
+
+def _tune(
+    spec: dict,
+    out: Path,
+    how: _Executor,
+    echo: Callable[[str], None],
+    record: dict | None = None,
+) -> dict[str, Path]:
+    """A tuning sweep (`evoac.sweep.tune`): new in `out`, or continued from its record."""
+    from evoac.sweep.tune import groups, run_tuning
+
+    if how.kind != "local" or how.workers != 1:
+        raise EvoacError(
+            "--sampler tpe runs its trials one after another here; drop --executor and --workers"
+        )
+    groups(spec)  # every study's space probed before anything is written
+    if record is None and (out / SWEEP_FILE).is_file():
+        record = _read_record(out)
+        if record["spec"] != json.loads(json.dumps(spec)):
+            raise EvoacError(
+                f"--out {str(out)!r} holds another sweep; continue it with evoac sweep "
+                f"--resume {out}, or give another --out"
+            )
+    if record is None:
+        if out.is_file() or (out.is_dir() and any(out.iterdir())):
+            raise EvoacError(f"--out {str(out)!r} exists and holds no sweep; give a new directory")
+        prepare_out_dir(out)
+        prepare_out_dir(out / TRIALS_DIR)
+        record = {"format": FORMAT, "spec": spec, "trials": [], "tuning": {}}
+        atomic_write(out / SWEEP_FILE, json.dumps(record, indent=2))
+    echo(f"tuning {out}: TPE, {len(record['trials'])} trials asked so far")
+    return run_tuning(out, record, echo)
 
 
 def load_sweep(sweep_dir: str | Path) -> tuple[list[Trial], str]:
@@ -109,6 +146,17 @@ def load_sweep(sweep_dir: str | Path) -> tuple[list[Trial], str]:
     return [Trial.from_record(t) for t in record["trials"]], record["spec"].get(
         "rank_by", DEFAULT_RANK_BY
     )
+
+
+def write_sweep_report(sweep_dir: str | Path, out: str | Path) -> dict[str, Path]:
+    """The report of the sweep in `sweep_dir` (a grid's or a tuning's) written again into `out`."""
+    record = _read_record(Path(sweep_dir), "sweep directory")
+    if record["spec"].get("sampler") == "tpe":
+        from evoac.sweep.tune import write_tuning_report
+
+        return write_tuning_report(Path(sweep_dir), record, Path(out))
+    trials, rank_by = load_sweep(sweep_dir)
+    return write_report(trials, Path(sweep_dir), Path(out), rank_by)
 
 
 def finished_trial_dirs(sweep_dir: str | Path) -> list[Path]:

@@ -41,10 +41,13 @@ SPEC_KEYS = (
     "seed_block",
     "rank_by",
     "batch",
+    "sampler",
+    "pruner",
+    "objective",
     "study",
 )
 """A spec's own keys; the others are `RunConfig` fields (`RUN_KEYS`)."""
-TOP_LEVEL_ONLY = ("rank_by", "batch", "study")
+TOP_LEVEL_ONLY = ("rank_by", "batch", "sampler", "pruner", "objective", "study")
 DEFAULTS = {"env": ["CartPole-v0"], "preset": ["default"], "grid": {}, "set": {}, "sample": 0}
 FORMAT = "evoac-sweep/1"
 
@@ -157,7 +160,7 @@ def parse_range(text: str) -> dict:
     raise EvoacError(f"--range {text!r} is not of the form LOW:HIGH or LOW:HIGH:log")
 
 
-def check_spec(spec: Mapping[str, Any], where: str = "sweep spec") -> dict:
+def check_spec(spec: Mapping[str, Any], where: str = "sweep spec", tuned: bool = False) -> dict:
     """The spec with its keys checked (one-line `EvoacError`s naming `where`) and the keys
     that take names as lists; the values are checked when the trials are configured."""
     allowed = (*SPEC_KEYS, *run_keys())
@@ -167,6 +170,11 @@ def check_spec(spec: Mapping[str, Any], where: str = "sweep spec") -> dict:
             f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(sorted(allowed))}"
         )
     checked = dict(spec)
+    if where == "sweep spec":
+        tuned = checked.get("sampler") == "tpe"
+        from evoac.sweep.tune import check_tuning
+
+        check_tuning(checked, where)
     for key in LIST_KEYS:
         if key in checked:
             names = checked[key]
@@ -189,7 +197,7 @@ def check_spec(spec: Mapping[str, Any], where: str = "sweep spec") -> dict:
     sample = checked.get("sample", 0)
     if not isinstance(sample, int) or isinstance(sample, bool) or sample < 0:
         raise EvoacError(f"{where}: sample={sample!r} is out of range; expected an int >= 0")
-    if sample and not checked.get("ranges"):
+    if sample and not checked.get("ranges") and not (tuned and checked.get("grid")):
         raise EvoacError(f"{where}: sample={sample} needs ranges to sample from (--range)")
     if checked.get("ranges") and not sample:
         raise EvoacError(f"{where}: ranges are sampled only with sample=N >= 1 (--sample)")
@@ -204,7 +212,7 @@ def check_spec(spec: Mapping[str, Any], where: str = "sweep spec") -> dict:
         if where != "sweep spec" or not isinstance(studies, list) or not studies:
             raise EvoacError(f"{where}: study must be a non-empty list of tables (top level only)")
         checked["study"] = [
-            check_spec(_as_table(s, f"study {i + 1}"), f"study {i + 1}")
+            check_spec(_as_table(s, f"study {i + 1}"), f"study {i + 1}", tuned)
             for i, s in enumerate(studies)
         ]
         for i, study in enumerate(checked["study"]):
@@ -296,7 +304,7 @@ def _path_safe(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_.=," else "_" for c in text)
 
 
-def _trial_name(index: int, algo: str, env: str, preset: str, point: dict, block: str) -> str:
+def trial_name(index: int, algo: str, env: str, preset: str, point: dict, block: str) -> str:
     shown = ",".join(f"{k}={_shown(v)}" for k, v in point.items())
     parts = [f"{index:03d}", algo, env, preset, shown, block]
     return _path_safe("-".join(p for p in parts if p))[:120]
@@ -325,7 +333,7 @@ def expand(spec: Mapping[str, Any]) -> list[Trial]:
             for point in _points(study, algo):
                 for block in blocks:
                     label = f"s{block[0]}-{block[-1]}" if len(blocks) > 1 else ""
-                    name = _trial_name(len(trials), algo, env, preset, point, label)
+                    name = trial_name(len(trials), algo, env, preset, point, label)
                     overrides = dict(study["set"]) | point
                     trial = Trial(name, algo, env, preset, block, overrides, point, run)
                     try:
