@@ -7,8 +7,9 @@ against rl-baselines3-zoo's published figures, per algorithm and env.
 
 One protocol on both sides: the rl-zoo settings (`benchmarks/rlzoo.toml`, evoac's `rlzoo`
 presets), rl-zoo's `n_timesteps` as the env-step budget, no early stop, deterministic
-(greedy) evaluations of 100 episodes at 20 evenly spaced marks (evoac: after the first
-iteration past each mark; its solved steps are rounded up to the mark grid), the last one at
+(greedy) evaluations of 100 episodes at 20 evenly spaced marks (evoac: `eval_marks = 20`,
+after the whole iterations that can spend at most budget/20 steps; its solved steps are
+rounded up to the mark grid), the last one at
 the end of the budget; raw returns, observation statistics frozen. Final return: that last
 evaluation's mean, per seed. Solved: the final evaluation at or above the env's solve score;
 steps to solved: the first mark whose evaluation reached it (Kaplan-Meier, censored at the
@@ -24,7 +25,6 @@ evoac's median does too.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -79,10 +79,7 @@ def pick(names: str | None, allowed: list[str], flag: str) -> list[str]:
 
 def train_cell(algo: str, env: str, budget: int, seeds: int, out: Path) -> None:
     """evoac's `rlzoo` preset of `algo` on `env`, `seeds` seeds, into `out` (resumed if there)."""
-    from evoac.algorithm import step_bounds
     from evoac.api import configure, train_configured
-    from evoac.envs import make_env
-    from evoac.registry import get_entry
 
     done = out / "summary.json"
     if done.exists() and len(json.loads(done.read_text())["per_seed"]) >= seeds:
@@ -93,14 +90,7 @@ def train_cell(algo: str, env: str, budget: int, seeds: int, out: Path) -> None:
         "max_steps": budget, "early_stop": False, "eval_episodes": EVAL_EPISODES,
         "confirm_episodes": 0,
     }  # fmt: skip
-    run, config = configure(algo, settings)
-    jax_env, env_params, spec = make_env(env)
-    planned = config.for_run(1) if hasattr(config, "for_run") else config  # a stand-in length
-    algorithm = get_entry(algo).build(planned, jax_env, env_params, spec.horizon)
-    # Evaluate after the whole iterations that can spend budget / MARKS steps, at most.
-    iterations = max(1, budget // MARKS // step_bounds(algorithm, spec.horizon)[1])
-    every = iterations * algorithm.episodes_per_iteration
-    run = dataclasses.replace(run, eval_every=every)
+    run, config = configure(algo, settings | {"eval_marks": MARKS})
     train_configured(run, config, out, progress=True, overwrite=done.exists())
 
 

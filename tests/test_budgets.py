@@ -15,6 +15,7 @@ import pytest
 from evoac import cli
 from evoac.a2c import A2C, A2CConfig
 from evoac.algorithm import TRAIN_STEPS
+from evoac.api import configure
 from evoac.registry import ALGORITHMS, AlgorithmEntry, register
 from evoac.runner import RunConfig, Trainer, inspect_run, resume, train
 
@@ -144,6 +145,7 @@ BAD_BUDGETS = {
     "steps below one iteration": (["es", "--max-steps", "10"], ["--max-steps=10", "at least 50"]),
     "negative steps": (["a2c", "--max-steps", "-1"], ["--max-steps=-1", ">= 0"]),
     "no budget": (["a2c", "--max-episodes", "0"], ["--max-episodes", "--max-steps"]),
+    "eval marks without steps": (["a2c", "--eval-marks", "20"], ["--eval-marks=20", "--max-steps"]),
 }
 
 
@@ -158,6 +160,18 @@ def test_bad_budgets_exit_2_with_one_line_and_write_nothing(tmp_path, capsys, na
     for needle in needles:
         assert needle in lines[0], (needle, lines[0])
     assert not out.exists()
+
+
+def test_eval_marks_evaluate_every_algorithm_at_the_same_fraction_of_a_step_budget():
+    """20 marks on 64,000 steps: after whole iterations of at most 3,200 steps, whatever an
+    algorithm's iteration (ppo 4 x 128 steps; n-step a2c 8 x 5; ES's episodes up to 200 steps)."""
+    marks = {"max_steps": 64_000, "max_episodes": 0, "eval_marks": 20, "num_seeds": 1}
+    for algo, per_block in (("ppo", 3200 // 512), ("es", 3200 // 200 // 50)):
+        run, config = configure(algo, marks)
+        plan = Trainer(run, config).plan
+        assert plan.iterations_per_block == max(1, per_block), algo
+    run, config = configure("a2c", marks, {"mode": "nstep", "num_envs": 8, "num_steps": 5})
+    assert Trainer(run, config).plan.iterations_per_block == 3200 // 40
 
 
 def test_train_with_max_steps_alone_writes_it_in_the_summary(tmp_path, capsys):

@@ -51,6 +51,13 @@ class RunConfig:
         low=0,
     )
     eval_every: int = option(50, "training episodes between evaluations", low=1)
+    eval_marks: int = option(
+        0,
+        "with max_steps: evaluate after the whole iterations that can spend at most "
+        "max_steps/eval_marks steps, about eval_marks times a run, in place of eval_every "
+        "(0: every eval_every episodes)",
+        low=0,
+    )
     eval_episodes: int = option(100, "episodes per evaluation", low=1)
     eval_greedy: bool = option(
         True, "evaluate the greedy policy (argmax; continuous actions: the mean)"
@@ -277,11 +284,21 @@ class Plan:
                 "and {max_steps}=0 leave no training budget; give either one >= 1",
             )
         total_iterations = min(bounds)
+        if run.eval_marks and not run.max_steps:
+            raise FieldError(
+                RunConfig,
+                "eval_marks",
+                run.eval_marks,
+                "spaces evaluations over a step budget; give {max_steps} too, or use "
+                "{eval_every} (episodes)",
+            )
+        if run.eval_marks:  # the same marks in steps for algorithms of any iteration size
+            per_block = max(1, run.max_steps // run.eval_marks // most_steps)
+        else:
+            per_block = max(1, math.ceil(run.eval_every / per_iteration))
         # An evaluation interval past the budget makes one block of the budget, not a block
         # whose iterations past the budget would all run masked.
-        iterations_per_block = min(
-            total_iterations, max(1, math.ceil(run.eval_every / per_iteration))
-        )
+        iterations_per_block = min(total_iterations, per_block)
         total_blocks = math.ceil(total_iterations / iterations_per_block)
         likely_blocks = total_blocks
         if run.max_steps:

@@ -102,7 +102,7 @@ def config_record(run: RunConfig, algo_config: Any) -> dict:
     }
 
 
-LATER_RUN_FIELDS = {"max_steps": 0, "seed_ids": (), "vector_mode": "sync"}
+LATER_RUN_FIELDS = {"max_steps": 0, "seed_ids": (), "vector_mode": "sync", "eval_marks": 0}
 """`RunConfig` fields added after runs were first written, and their defaults: at their
 default (or empty) they fingerprint as a config.json without them, so that older runs still
 resume."""
