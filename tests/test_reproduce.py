@@ -29,7 +29,9 @@ RUNS = [
 def small_reproduction(tmp_path_factory):
     """All five systems in every variant, 2 seeds each, a budget of a few iterations."""
     out = tmp_path_factory.mktemp("reproduce")
-    paths = reproduce("CartPole-v0", num_seeds=2, out=out, max_episodes=600, progress=False)
+    paths = reproduce(
+        "CartPole-v0", num_seeds=2, out=out, preset="paper", max_episodes=600, progress=False
+    )
     return out, paths
 
 
@@ -70,6 +72,31 @@ def test_reproduce_writes_a_row_per_run_and_unit_with_the_censored_statistics(
     for algo, variant in RUNS:
         assert f"| {algo} | paper | {variant} |" in markdown
     assert "First hit:" in markdown and "right-censored" in markdown
+
+
+def test_a_preset_counted_in_steps_runs_its_step_budget_at_marks_beside_the_paper(tmp_path):
+    """CartPole-v0's default: the paper's episodic A2C beside rl-zoo's n-step A2C, this one on
+    its own step budget, evaluated at STEP_EVAL_MARKS marks, and both in steps too."""
+    from evoac.reproduce import DEFAULT_PRESETS
+
+    assert DEFAULT_PRESETS["CartPole-v0"] == "paper,rlzoo"
+    reproduce(
+        "CartPole-v0", num_seeds=2, out=tmp_path, algorithms=("a2c",), max_episodes=100,
+        max_steps=4000, progress=False,
+    )  # fmt: skip
+    summary = json.loads((tmp_path / "runs" / "a2c-rlzoo-sampled" / "summary.json").read_text())
+    config = json.loads((tmp_path / "runs" / "a2c-rlzoo-sampled" / "config.json").read_text())
+    assert config["run"]["max_steps"] == 4000 and config["run"]["max_episodes"] == 0
+    assert config["run"]["eval_marks"] == 500 and config["algo_config"]["mode"] == "nstep"
+    paper = json.loads((tmp_path / "runs" / "a2c-paper-sampled" / "config.json").read_text())
+    assert paper["run"]["max_episodes"] == 100 and paper["run"]["eval_every"] == 1
+    for seed in summary["per_seed"]:
+        assert seed["status"] == "solved" or seed["train_steps"] >= 4000
+    with open(tmp_path / "table.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    steps = {r["preset"]: r for r in rows if r["unit"] == "steps"}
+    assert set(steps) == {"paper", "rlzoo"} and float(steps["rlzoo"]["budget"]) == 4000
+    assert "| a2c | rlzoo | sampled | 2 |" in (tmp_path / "table.md").read_text()
 
 
 def test_reproduce_writes_every_figure_the_comparisons_and_the_verdict(small_reproduction):

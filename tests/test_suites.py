@@ -76,7 +76,7 @@ def test_evoac_plot_redraws_a_suite_from_its_results_files(small_suite, tmp_path
         (["--suite", "eppo"], "brax/inverted_pendulum needs Brax, the brax extra"),
         (["--suite", "eppo", "--envs", "CartPole-v1"], "--envs 'CartPole-v1' is not in suite eppo"),
         (["--suite", "nope"], "--suite 'nope' is unknown; valid suites: eppo"),
-        (["--envs", MCC], "--envs and --max-steps go with --suite"),
+        (["--envs", MCC], "--envs goes with --suite"),
         (["--suite", "eppo", "--max-steps", "0"], "--max-steps=0 is out of range"),
     ],
     ids=["unavailable-env", "env-not-in-suite", "unknown-suite", "envs-alone", "bad-budget"],

@@ -65,6 +65,12 @@ TABLE_COLUMNS = (
     "paper_converged_iteration",
 )
 
+STEP_EVAL_MARKS = 500
+"""Evaluations of a run with a step budget (a preset counted in steps, as `rlzoo`): after
+the whole iterations that can spend at most budget/500 steps (1,000 steps on CartPole-v0),
+not after every iteration of a few dozen steps, whose evaluations would cost 100 times its
+training."""
+
 DEFINITIONS = (
     "First hit: the end of the iteration in which a training episode first returned at least "
     "the threshold (the paper's measure). Solved: the current policy's evaluation on 100 "
@@ -72,8 +78,12 @@ DEFINITIONS = (
     "500 fresh episodes). Training episodes are every episode an algorithm ran to decide an "
     "update, ES population evaluations and E-A2C member training included; evaluation "
     "episodes are not charged. An iteration is one A2C update, one ES generation, one Vanilla "
-    "E-A2C round (ES generation + A2C update) or one E-A2C generation. Every algorithm is "
-    "evaluated after every iteration; in episodes, solved is read at the same marks for all, "
+    "E-A2C round (ES generation + A2C update) or one E-A2C generation (n-step A2C, the rlzoo "
+    "preset: one update on num_envs x num_steps steps). A preset counted in episodes is "
+    "evaluated after every iteration and shares the episode budget; one counted in env steps "
+    "(rlzoo) runs its own step budget (rl-zoo's n_timesteps) and is evaluated at "
+    f"{STEP_EVAL_MARKS} marks of it, so its solved is read at those marks. In episodes, "
+    "solved is read at the same marks for all, "
     f"every {SOLVED_MARKS} training episodes (the first mark by which an evaluation passed), "
     "in iterations and steps at the iteration itself. Every seed counts: a seed that did not "
     "get there is right-censored where it stopped training (the budget unless it diverged); "
@@ -178,10 +188,10 @@ def table_markdown(rows: Sequence[dict]) -> str:
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
     extra = [
-        "| algo | preset | variant | budget: episodes | iterations | first hit: RMST episodes | "
-        "RMST iterations | KM steps | solved: RMST episodes | RMST iterations | KM steps | "
-        "finishers only: first hit mean episodes | solved mean episodes |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| algo | preset | variant | budget: episodes | iterations | steps | first hit: RMST "
+        "episodes | RMST iterations | KM steps | solved: RMST episodes | RMST iterations | "
+        "KM steps | finishers only: first hit mean episodes | solved mean episodes |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for (algo, preset, variant), units in by_run.items():
         e, i, s = units["episodes"], units["iterations"], units["steps"]
@@ -193,7 +203,8 @@ def table_markdown(rows: Sequence[dict]) -> str:
         )
         extra.append(
             f"| {algo} | {preset} | {variant} | {e['budget']:,.0f} | {i['budget']:,.0f} | "
-            f"{number_cell(e['first_hit_rmst'])} | {number_cell(i['first_hit_rmst'], 1)} | "
+            f"{s['budget']:,.0f} | {number_cell(e['first_hit_rmst'])} | "
+            f"{number_cell(i['first_hit_rmst'], 1)} | "
             f"{_reached(s, s['first_hit_km_median'])} | {number_cell(e['solved_rmst'])} | "
             f"{number_cell(i['solved_rmst'], 1)} | {_reached(s, s['solved_km_median'])} | "
             f"{number_cell(e['first_hit_mean'])} | {number_cell(e['solved_mean'])} |"
@@ -356,9 +367,10 @@ def report(run_dirs: Sequence[str | Path], out: str | Path) -> dict[str, Path]:
     return paths
 
 
-DEFAULT_PRESETS = {"MountainCar-v0": "paper,mountaincar"}
-"""What `reproduce` runs without `preset`, per environment (else `paper`): on MountainCar the
-paper's settings, which fail as the paper says, beside the exploration presets."""
+DEFAULT_PRESETS = {"CartPole-v0": "paper,rlzoo", "MountainCar-v0": "paper,mountaincar,rlzoo"}
+"""What `reproduce` runs without `preset`, per environment (else `paper`): the paper's
+settings, beside rl-zoo's (the n-step A2C a field's baseline would run); on MountainCar, the
+paper's settings fail as the paper says, beside the exploration presets."""
 DEFAULT_BUDGETS = {"CartPole-v0": 10_000, "MountainCar-v0": 5_000}
 """The training-episode budget every algorithm of a `reproduce` shares, per environment (else
 10,000): enough for the slowest method's seeds to mostly get there."""
@@ -376,6 +388,7 @@ def reproduce(
     progress: bool = True,
     overwrite: bool = False,
     variants: Sequence[str] = VARIANTS,
+    max_steps: int | None = None,
 ) -> dict[str, Path]:
     """Train every algorithm with `preset` on `env_id`, then `report` into `out`.
 
@@ -387,9 +400,12 @@ def reproduce(
     or sampled candidate actions, `registry.variants`; A2C has one), in
     `out/runs/ALGO-PRESET-VARIANT`.
 
-    Every run gets the same training-episode budget (`max_episodes`, default
-    `DEFAULT_BUDGETS`) and is evaluated after every iteration, so that first hit and solved
-    are measured alike in episodes and in iterations. With `early_stop` (default) a seed stops
+    Every run of a preset counted in episodes gets the same training-episode budget
+    (`max_episodes`, default `DEFAULT_BUDGETS`) and is evaluated after every iteration, so that
+    first hit and solved are measured alike in episodes and in iterations. A preset counted in
+    env steps (`rlzoo`) runs its own step budget (`max_steps`, default the preset's, rl-zoo's
+    `n_timesteps`), evaluated at `STEP_EVAL_MARKS` marks; the tables give every run in steps
+    too. With `early_stop` (default) a seed stops
     once it has hit and solved, which keeps A2C's per-iteration evaluations affordable; first
     hit and solved do not depend on it, and figures show how many seeds remain.
     A run already in `out` with the same settings is reused (finished) or resumed (killed);
@@ -424,6 +440,12 @@ def reproduce(
         for name in [name for name in wanted if name in entry.presets] or ["paper"]:
             base = build_config(entry.name, name, env_id=env_id)
             own = registry.variants(entry.name, base)
+            steps = registry.default_budget(entry.name, name, env_id)[1]
+            if steps:  # a preset counted in steps: its step budget, evaluated at marks
+                steps = max_steps or steps
+                counted = {"max_episodes": 0, "max_steps": steps, "eval_marks": STEP_EVAL_MARKS}
+            else:
+                counted = {"max_episodes": budget, "eval_every": 1}  # after every iteration
             for variant in [v for v in variants if v in own] or own[:1]:
                 overrides = registry.variant_overrides(entry.name, base, variant)
                 run = RunConfig(
@@ -431,9 +453,8 @@ def reproduce(
                     env_id=env_id,
                     preset=name,
                     num_seeds=num_seeds,
-                    max_episodes=budget,
-                    eval_every=1,  # after every iteration
                     early_stop=early_stop,
+                    **counted,
                 )
                 config = build_config(entry.name, name, overrides, env_id)
                 jobs.append((run, config, out / "runs" / f"{entry.name}-{name}-{variant}"))
