@@ -38,6 +38,7 @@ RLZOO_COMMIT = "22e3ff2450fd92033f7f032915e1f64894a09584"
 N_MARKS = 20
 N_EVAL_EPISODES = 100
 FIVE_SEEDS_UNDER_S = 600.0
+FIVE_SEEDS, THREE_SEEDS = 5, 3  # the issue: 5 seeds where one run takes under 10 minutes, else 3
 SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf", "delta_std")
 
 
@@ -289,12 +290,13 @@ def seeds_for(out: Path, algo: str, env_id: str) -> int | None:
         return None
     data = json.loads(path.read_text())
     seconds = data.get("wall_seconds", data["train_seconds"])
-    return 5 if seconds < FIVE_SEEDS_UNDER_S else 3
+    return FIVE_SEEDS if seconds < FIVE_SEEDS_UNDER_S else THREE_SEEDS
 
 
 def run_all(out: Path, cells: dict[tuple[str, str], dict[str, Any]]) -> int:
-    """Seed 0 of every cell (cheapest first), then each cell's remaining seeds; failures logged
-    and skipped. The number of failed runs."""
+    """Seed by seed over every cell (cheapest first), so that each cell reaches the seeds a
+    verdict needs before any cell gets its fourth; failures logged and skipped. The number of
+    failed runs."""
     failures = 0
 
     def attempt(algo: str, env_id: str, seed: int) -> None:
@@ -309,17 +311,17 @@ def run_all(out: Path, cells: dict[tuple[str, str], dict[str, Any]]) -> int:
     order = ordered_cells(cells)
     for algo, env_id in order:
         attempt(algo, env_id, 0)
-    for algo, env_id in order:
-        n_seeds = seeds_for(out, algo, env_id)
-        for seed in range(1, n_seeds or 0):
-            attempt(algo, env_id, seed)
+    for seed in range(1, max(FIVE_SEEDS, THREE_SEEDS)):
+        for algo, env_id in order:
+            if seed < (seeds_for(out, algo, env_id) or 0):
+                attempt(algo, env_id, seed)
     print(f"all done, {failures} failed")
     return failures
 
 
 def list_cells(out: Path, cells: dict[tuple[str, str], dict[str, Any]]) -> None:
     for algo, env_id in ordered_cells(cells):
-        done = [s for s in range(5) if result_path(out, algo, env_id, s).exists()]
+        done = [s for s in range(FIVE_SEEDS) if result_path(out, algo, env_id, s).exists()]
         n_seeds = seeds_for(out, algo, env_id)
         want = "?" if n_seeds is None else str(n_seeds)
         steps = int(cells[(algo, env_id)]["n_timesteps"])
