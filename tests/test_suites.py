@@ -29,12 +29,18 @@ def test_the_suite_states_its_seeds_budgets_and_environments():
         "vanilla-eppo": "mountaincar",
         "eppo": "mountaincar",
     }
+    assert EPPO.envs[0].baselines == (("ppo", "rlzoo"),)  # the plain learner at rl-zoo's settings
 
 
 def test_every_algorithm_trains_the_same_seeds_for_the_same_env_steps(small_suite):
     runs = small_suite / MCC / "runs"
     summaries = {d.name: json.loads((d / "summary.json").read_text()) for d in runs.iterdir()}
-    assert set(summaries) == {"ppo-cleanrl", "vanilla-eppo-mountaincar", "eppo-mountaincar"}
+    assert set(summaries) == {
+        "ppo-cleanrl",
+        "vanilla-eppo-mountaincar",
+        "eppo-mountaincar",
+        "ppo-rlzoo",
+    }
     for summary in summaries.values():
         assert (summary["max_steps"], summary["max_episodes"], summary["seeds"]) == (
             12000,
@@ -52,11 +58,16 @@ def test_the_suite_writes_tables_comparisons_and_figures_in_env_steps(small_suit
     assert all(f"| {algo} |" in table for algo in EPPO.algorithms)
     with open(env_out / "table.csv") as handle:
         rows = list(csv.DictReader(handle))
-    assert [r["algo"] for r in rows] == list(EPPO.algorithms)
+    assert [(r["algo"], r["preset"]) for r in rows] == [
+        ("ppo", "cleanrl"),
+        ("vanilla-eppo", "mountaincar"),
+        ("eppo", "mountaincar"),
+        ("ppo", "rlzoo"),
+    ]
     assert {r["unit"] for r in rows} == {"steps"} and {r["budget"] for r in rows} == {"12000.0"}
     with open(env_out / "comparisons.csv") as handle:
         pairs = list(csv.DictReader(handle))
-    assert len(pairs) == 3 * 2 and {p["unit"] for p in pairs} == {"steps"}  # 3 pairs x 2 measures
+    assert len(pairs) == 6 * 2 and {p["unit"] for p in pairs} == {"steps"}  # 6 pairs x 2 measures
     assert "P(A < B)" in table
     for figure in ("comparison-steps.png", "survival-steps.png"):
         assert (env_out / "figures" / figure).stat().st_size > 0

@@ -47,6 +47,9 @@ class SuiteEnv:
     eval_steps: int = 25_000
     """The policy is evaluated (100 greedy episodes) about every this many env steps: after
     the whole iterations that spend at least it (`step_bounds`' fewest steps)."""
+    baselines: tuple[tuple[str, str], ...] = ()
+    """(algorithm, preset) runs beside the suite's, at the same seeds and step budget: the
+    plain learner with the field's settings, where they exist for the env."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,7 @@ EPPO = Suite(
             max_steps=300_000,
             # PPO as CleanRL sets it up, which the hybrids' exploration is measured against.
             presets={"ppo": "cleanrl", "vanilla-eppo": "mountaincar", "eppo": "mountaincar"},
+            baselines=(("ppo", "rlzoo"),),  # rl-zoo's: gSDE, normalisation
         ),
         # Sized for 2-3 minutes per algorithm (compiling 15-50 s a Brax program on CPU), by
         # estimate: not yet measured in this tree, which lacks the Brax environments.
@@ -124,14 +128,16 @@ def eval_every(algo: Any, horizon: int, eval_steps: int) -> int:
 def suite_jobs(
     suite: Suite, env: SuiteEnv, out: Path, num_seeds: int | None, max_steps: int | None
 ) -> list[tuple[Any, Any, Path]]:
-    """(RunConfig, algorithm config, run directory) of every algorithm on `env`."""
+    """(RunConfig, algorithm config, run directory) of every algorithm on `env`, then of its
+    baselines."""
     from evoac.runner import RunConfig
 
     jax_env, env_params, spec = make_env(env.env_id)
     steps = max_steps or env.max_steps
     jobs = []
-    for name in suite.algorithms:
-        preset = env.presets.get(name) or resolve_preset(name, "paper", env.env_id)
+    runs = [(name, env.presets.get(name)) for name in suite.algorithms] + list(env.baselines)
+    for name, preset in runs:
+        preset = preset or resolve_preset(name, "paper", env.env_id)
         config = build_config(name, preset, env_id=env.env_id)
         algo = get_entry(name).build(config, jax_env, env_params, spec.horizon)
         run = RunConfig(
