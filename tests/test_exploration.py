@@ -320,11 +320,13 @@ def test_reproduce_on_mountaincar_runs_the_paper_presets_beside_the_exploration_
         out=tmp_path / "r",
         algorithms=("a2c", "es"),
         max_episodes=50,
+        max_steps=2000,
         variants=("sampled",),
         progress=False,
     )
     assert _runs_in_table(tmp_path / "r") == [
         ("a2c", "paper"),
+        ("a2c", "rlzoo"),
         ("es", "paper"),
         ("es", "mountaincar"),
     ]

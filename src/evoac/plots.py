@@ -182,7 +182,7 @@ stopping, the few seeds left are the slow ones, and their mean says little of th
 
 def _while_enough_seeds(n: np.ndarray, *arrays: np.ndarray) -> list[np.ndarray]:
     """`arrays` with NaN where fewer than `MIN_SEED_SHARE` of the seeds are behind the mean."""
-    few = n < max(1, MIN_SEED_SHARE * n.max())
+    few = n < max(1, MIN_SEED_SHARE * n.max(initial=0))  # no finished episode yet: n empty
     return [np.where(few, np.nan, a) for a in arrays]
 
 
