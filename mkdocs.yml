@@ -53,5 +53,5 @@ nav:
       - Algorithms: reference/algorithms.md
       - Environments: reference/envs.md
       - Runner: reference/runner.md
-      - Experiments: reference/experiments.md
+      - Experiments and the CLI: reference/experiments.md
       - Analysis: reference/analysis.md

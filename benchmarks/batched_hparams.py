@@ -29,7 +29,7 @@ def worker(args: argparse.Namespace) -> None:
     import evoac
 
     evoac.configure_jax()
-    from evoac.registry import build_config
+    from evoac.algorithms.registry import build_config
     from evoac.runner import RunConfig, train
     from evoac.runner.batched import train_batched
 

@@ -64,7 +64,7 @@ def training(
 ) -> dict:
     """Two runs of `algo` (its preset with `overrides`): the first compiles (cold cache), the
     second is the steady one."""
-    from evoac.registry import build_config
+    from evoac.algorithms.registry import build_config
     from evoac.runner import RunConfig, train
 
     horizon_episodes = 10**9  # no evaluation before the end of the budget
@@ -112,7 +112,7 @@ def main() -> None:
     import evoac
 
     evoac.configure_jax()  # as `evoac train` runs: a CPU device per core, evoac's XLA flags
-    from evoac.registry import ALGORITHMS, build_config
+    from evoac.algorithms.registry import ALGORITHMS, build_config
 
     print(f"{opts.env}, {opts.seeds} seeds; {cpu_name()}, load average {load_average()}")
     for algo in opts.algos.split(","):

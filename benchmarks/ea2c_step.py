@@ -43,10 +43,10 @@ import evoac
 # JAX's backend; importing jax alone does not.
 evoac.configure_jax()
 
-from evoac import networks  # noqa: E402
+from evoac import distributions  # noqa: E402
+from evoac.algorithms.hybrids import EvolutionaryA2C  # noqa: E402
+from evoac.algorithms.registry import build_config  # noqa: E402
 from evoac.envs import make_env  # noqa: E402
-from evoac.hybrids import EvolutionaryA2C  # noqa: E402
-from evoac.registry import build_config  # noqa: E402
 
 
 def on_every_device(fn: Callable, *args: Any) -> tuple[Callable, tuple]:
@@ -102,7 +102,7 @@ def report(algo: EvolutionaryA2C, generations: int, calls: int) -> None:
     batch = jax.jit(sample)(members, keys)
 
     def choose(params, obs, key):
-        return networks.act(a2c.actor, params, obs, key, greedy=False)
+        return distributions.act(a2c.actor, params, obs, key, greedy=False)
 
     ceiling = jax.vmap(ceiling_lane(algo.env, algo.env_params, choose, horizon))
     update, step = jax.vmap(a2c.update), jax.vmap(a2c.step)

@@ -79,7 +79,7 @@ def worker_evoac(
     import evoac
 
     evoac.configure_jax()
-    from evoac.registry import build_config
+    from evoac.algorithms.registry import build_config
     from evoac.runner import RunConfig, train
 
     env_id = env_for(env_id, step_ms)

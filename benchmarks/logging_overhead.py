@@ -32,7 +32,7 @@ evoac.configure_jax()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from evoac.registry import build_config, default_budget  # noqa: E402
+from evoac.algorithms.registry import build_config, default_budget  # noqa: E402
 from evoac.runner import RunConfig, Trainer, rundir, train  # noqa: E402
 from evoac.runner.loggers import LogSettings, RunLogger  # noqa: E402
 from evoac.runner.program import reported_metrics  # noqa: E402

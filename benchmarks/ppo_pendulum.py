@@ -99,8 +99,8 @@ def worker_ceiling(seeds: int, steps: int) -> dict:
     evoac.configure_jax()
     import jax
 
+    from evoac.algorithms.registry import build_config, get_entry
     from evoac.envs import make_env
-    from evoac.registry import build_config, get_entry
     from evoac.runner import split_devices
 
     env, env_params, spec = make_env(ENV_ID)

@@ -98,7 +98,7 @@ def worker_train(algo: str, seeds: int, budget: int, eval_mode: str, repeats: in
     import evoac
 
     evoac.configure_jax()  # as `evoac train` runs: a CPU device per core, evoac's XLA flags
-    from evoac.registry import build_config
+    from evoac.algorithms.registry import build_config
     from evoac.runner import RunConfig, train
 
     eval_every, eval_episodes = (50, 100) if eval_mode == "default" else (budget, 1)
@@ -164,21 +164,21 @@ def worker_ceiling(algo: str, seeds: int, repeats: int) -> dict:
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    from evoac import networks
+    from evoac import distributions, networks
+    from evoac.algorithms.registry import build_config, get_entry
     from evoac.envs import make_env
-    from evoac.registry import build_config, get_entry
     from evoac.runner import seed_group_size, split_devices
 
     env, env_params, spec = make_env("CartPole-v0")
     config = build_config(algo, "paper")
     algorithm = get_entry(algo).build(config, env, env_params, spec.horizon)
     # ES candidates act through `ES.candidate_action` (greedy by default); A2C learners sample
-    # their actions through `networks.act`.
+    # their actions through `distributions.act`.
     es = getattr(algorithm, "es", algorithm)
     if hasattr(es, "candidate_action"):
         choose = es.candidate_action
     else:
-        choose = lambda params, obs, key: networks.act(actor, params, obs, key, greedy=False)  # noqa: E731
+        choose = lambda params, obs, key: distributions.act(actor, params, obs, key, greedy=False)  # noqa: E731
     actor, horizon = algorithm.actor, spec.horizon
     obs_dim = int(env.observation_space(env_params).shape[0])
 
@@ -426,7 +426,7 @@ def main() -> None:
 
     import tempfile
 
-    from evoac.registry import ALGORITHMS, default_budget
+    from evoac.algorithms.registry import ALGORITHMS, default_budget
 
     global CACHE_DIR
     cache = tempfile.TemporaryDirectory(prefix="evoac-bench-cache-")

@@ -59,7 +59,7 @@ def km(row: dict, unit: str) -> str:
 def budget(row: dict) -> str:
     """The trial's default budget: its algorithm's steps (E-PPO's), else its episodes (ppo's
     count an iteration as max(1, rollout steps // horizon) episodes, the runner's rule)."""
-    from evoac.registry import default_budget
+    from evoac.algorithms.registry import default_budget
 
     episodes, steps = default_budget(row["algo"], row["preset"], row["env"])
     if not episodes:

@@ -8,7 +8,8 @@ devices, and its digest is the SHA-256 of its `curves.csv`: every seed's trainin
 episodes and steps, and evaluations, per iteration. The cells: the paper presets on
 CartPole-v0 (seeds 0-7, 300 episodes), ppo's cleanrl and eppo's cleanrl on CartPole-v1 (seeds
 0-3, 8,192 and 16,384 steps). `--check FILE` compares with a recorded digest file and exits 1
-on any difference. A change that moves results on purpose records a new file.
+on any difference; `--cells a,b` checks only those (`tests/test_digests.py` pins three). A
+change that moves results on purpose records a new file.
 """
 
 from __future__ import annotations
@@ -36,12 +37,14 @@ CELLS = {
 }  # fmt: skip
 
 
-def digests() -> dict[str, str]:
+def digests(names: list[str] | None = None) -> dict[str, str]:
+    """The digest of each cell in `names` (default all)."""
     from evoac.api import configure
     from evoac.runner import train_in_memory
 
     out = {}
-    for name, (algo, env, preset, budget) in CELLS.items():
+    for name in names or list(CELLS):
+        algo, env, preset, budget = CELLS[name]
         settings = {"env_id": env, "preset": preset, "eval_every": 100, "eval_episodes": 10,
                     "devices": 2, **budget}  # fmt: skip
         run, config = configure(algo, settings)
@@ -57,14 +60,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, help="write the digests here (JSON)")
     parser.add_argument("--check", type=Path, help="compare with this digest file")
+    parser.add_argument("--cells", help="comma-separated cells (default all): " + ", ".join(CELLS))
     opts = parser.parse_args()
+    names = [n.strip() for n in opts.cells.split(",")] if opts.cells else None
+    for name in names or ():
+        if name not in CELLS:
+            parser.error(f"--cells: {name!r} is not one of {', '.join(CELLS)}")
     evoac.configure_jax()
-    found = digests()
+    found = digests(names)
     if opts.out:
         opts.out.write_text(json.dumps(found, indent=2) + "\n")
     if opts.check:
         recorded = json.loads(opts.check.read_text())
-        moved = [name for name in recorded if recorded[name] != found.get(name)]
+        moved = [name for name in found if recorded.get(name) != found[name]]
         print("unchanged" if not moved else f"moved: {', '.join(moved)}")
         sys.exit(1 if moved else 0)
 

@@ -141,7 +141,7 @@ def make_run():
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory):
     """3 seeds of A2C trained briefly: policies whose returns still vary (about 10 to 150)."""
-    from evoac.registry import build_config
+    from evoac.algorithms.registry import build_config
     from evoac.runner import RunConfig, train
 
     out = tmp_path_factory.mktemp("trained") / "a2c"

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac.a2c import A2C, A2CConfig, discounted_returns
+from evoac.algorithms.a2c import A2C, A2CConfig, discounted_returns
 from evoac.envs import Trajectory
 
 
@@ -228,8 +228,8 @@ def nstep_a2c(env_id="CartPole-v1", **overrides):
 
 def test_nstep_a2c_loss_and_gradient_are_sb3s_on_a_rollout():
     from evoac import networks
-    from evoac.a2c import NStepA2C
-    from evoac.ppo import gae
+    from evoac.algorithms.a2c import NStepA2C
+    from evoac.algorithms.ppo import gae
 
     algo = nstep_a2c(entropy_coef=0.01, value_coef=0.5, gae_lambda=0.9)
     assert isinstance(algo, NStepA2C) and algo.steps_per_iteration == 12
@@ -268,7 +268,7 @@ def test_nstep_a2c_loss_and_gradient_are_sb3s_on_a_rollout():
 
 
 def test_rmsprop_is_torchs_with_eps_outside_the_root():
-    from evoac.a2c import rmsprop
+    from evoac.algorithms.a2c import rmsprop
 
     config = A2CConfig(optimizer="rmsprop", rmsprop_alpha=0.9, rmsprop_eps=0.1)
     opt = rmsprop(0.5, config)
@@ -299,8 +299,8 @@ def test_settings_the_mode_or_optimiser_would_ignore_are_refused_in_one_line():
 
 
 def test_the_hybrids_drive_an_nstep_a2c_learner():
+    from evoac.algorithms.registry import build_config, get_entry
     from evoac.envs import make_env
-    from evoac.registry import build_config, get_entry
 
     env, env_params, spec = make_env("CartPole-v1")
     for algo in ("vanilla-ea2c", "ea2c"):

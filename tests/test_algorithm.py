@@ -9,9 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac import algorithm, networks
-from evoac.a2c import A2C, A2CConfig
-from evoac.algorithm import (
+from evoac import networks
+from evoac.algorithms import algorithm
+from evoac.algorithms.a2c import A2C, A2CConfig
+from evoac.algorithms.algorithm import (
     TRAIN_EPISODES,
     TRAIN_RETURN_MAX,
     TRAIN_RETURN_MEAN,
@@ -21,9 +22,9 @@ from evoac.algorithm import (
     Strategy,
     source_return_max,
 )
+from evoac.algorithms.registry import ALGORITHMS, build_config, get_entry
+from evoac.algorithms.strategies import make_strategy, strategy_names
 from evoac.envs import env_dims
-from evoac.registry import ALGORITHMS, build_config, get_entry
-from evoac.strategies import make_strategy, strategy_names
 
 SMALL = {"population_size": 4, "a2c_episodes": 1, "ppo_updates": 1}
 """Overrides (where a config has the field) that keep every algorithm's compile small."""
@@ -113,8 +114,8 @@ def test_every_strategy_satisfies_the_contract(name, selection):
 
 
 def test_the_runner_refuses_a_registration_that_misses_the_contract():
-    from evoac.envs import EvoacError
-    from evoac.registry import AlgorithmEntry, register
+    from evoac.algorithms.registry import AlgorithmEntry, register
+    from evoac.errors import EvoacError
     from evoac.runner import RunConfig, Trainer
 
     class NoSources:  # an A2C that forgot `episode_sources`
@@ -129,7 +130,8 @@ def test_the_runner_refuses_a_registration_that_misses_the_contract():
     register(AlgorithmEntry("no-sources", "A2C without episode sources", A2CConfig, NoSources))
     try:
         with pytest.raises(
-            EvoacError, match="not an evoac.algorithm.Algorithm: it lacks episode_sources"
+            EvoacError,
+            match="not an evoac.algorithms.algorithm.Algorithm: it lacks episode_sources",
         ):
             Trainer(RunConfig(algo="no-sources", num_seeds=1, max_episodes=5), A2CConfig())
     finally:

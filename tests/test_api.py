@@ -21,7 +21,8 @@ from gymnax.environments import environment, spaces
 
 import evoac
 import evoac.cli
-from evoac.envs import ENV_SPECS, EvoacError, make_env, specs
+from evoac.envs import ENV_SPECS, make_env, specs
+from evoac.errors import EvoacError
 
 SRC = Path(evoac.__file__).resolve().parents[1]
 

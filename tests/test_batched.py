@@ -10,8 +10,8 @@ import pytest
 from test_cli import run_main
 
 import evoac
+from evoac.algorithms.registry import ALGORITHMS, build_config
 from evoac.config import FieldError
-from evoac.registry import ALGORITHMS, build_config
 from evoac.runner import RunConfig, inspect_run, resume, train_in_memory
 from evoac.runner.batched import BatchedTrainer, batchable_fields, train_batched
 
@@ -48,7 +48,7 @@ def batched(tmp_path_factory, configs):
 def test_every_batchable_field_traces(algo):
     """Each algorithm's step and init run with all its batchable fields traced at once (a
     field used in Python control flow or numpy would fail here)."""
-    from evoac.a2c import NSTEP_ONLY
+    from evoac.algorithms.a2c import NSTEP_ONLY
 
     base = build_config(algo)
     fields = batchable_fields(algo)

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from evoac import cli
-from evoac.a2c import A2C, A2CConfig
-from evoac.algorithm import TRAIN_STEPS
+from evoac.algorithms.a2c import A2C, A2CConfig
+from evoac.algorithms.algorithm import TRAIN_STEPS
+from evoac.algorithms.registry import ALGORITHMS, AlgorithmEntry, register
 from evoac.api import configure
-from evoac.registry import ALGORITHMS, AlgorithmEntry, register
 from evoac.runner import RunConfig, Trainer, inspect_run, resume, train
 
 SMALL = dict(num_seeds=2, eval_every=50, eval_episodes=5, early_stop=False)

@@ -26,10 +26,10 @@ from typer.testing import CliRunner
 import evoac.cli
 import evoac.config
 import evoac.runner
-from evoac.a2c import A2CConfig
+from evoac.algorithms.a2c import A2CConfig
+from evoac.algorithms.es import ESConfig
+from evoac.algorithms.registry import ALGORITHMS, build_config
 from evoac.envs import ENV_SPECS
-from evoac.es import ESConfig
-from evoac.registry import ALGORITHMS, build_config
 from evoac.runner import RunConfig
 
 EVOAC = [sys.executable, "-m", "evoac.cli"]

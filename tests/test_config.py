@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from evoac.a2c import A2CConfig
+from evoac.algorithms.a2c import A2CConfig
 from evoac.config import (
     apply_overrides,
     check_field,
@@ -15,7 +15,7 @@ from evoac.config import (
     to_dict,
     validate,
 )
-from evoac.envs import EvoacError
+from evoac.errors import EvoacError
 
 
 @dataclasses.dataclass(frozen=True)

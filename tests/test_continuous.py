@@ -13,8 +13,8 @@ import pytest
 
 import evoac
 from evoac import interop
+from evoac.algorithms.registry import build_config, get_entry
 from evoac.cli import main
-from evoac.registry import build_config, get_entry
 from evoac.runner import RunConfig, train
 
 

@@ -8,9 +8,10 @@ import pytest
 import scipy.stats
 
 from evoac import distributions, networks
-from evoac.a2c import A2C, A2CConfig
+from evoac.algorithms.a2c import A2C, A2CConfig
 from evoac.distributions import Categorical, DiagonalGaussian, two_action_log_prob_and_entropy
-from evoac.envs import EvoacError, make_env
+from evoac.envs import make_env
+from evoac.errors import EvoacError
 
 
 @pytest.mark.parametrize("num_actions", [2, 3])
@@ -29,8 +30,8 @@ def test_greedy_actions_are_the_argmax_of_the_logits(num_actions):
     for act in (
         lambda v, o: dist.act(actor, v, o, key, True),
         lambda v, o: dist.act(actor, v, o, key, True, networks.forward),
-        lambda v, o: networks.act(actor, v, o, key, greedy=True),
-        lambda v, o: networks.evaluation_action(actor, v, o, key, True),
+        lambda v, o: distributions.act(actor, v, o, key, greedy=True),
+        lambda v, o: distributions.evaluation_action(actor, v, o, key, True),
     ):
         np.testing.assert_array_equal(jax.vmap(act)(variables, obs), expected)
         assert int(act(tied, obs[0, 0])) == 0
@@ -295,8 +296,8 @@ def test_gsde_samples_latent_times_a_held_matrix_and_scores_its_normal():
 
 
 def test_use_sde_is_refused_on_discrete_actions_in_one_line():
+    from evoac.algorithms.registry import build_config
     from evoac.config import FieldError
-    from evoac.registry import build_config
 
     env, env_params, _ = make_env("CartPole-v1")
     with pytest.raises(FieldError, match="use_sde=True applies only to continuous action"):

@@ -19,7 +19,6 @@ from evoac.envs import (
     QUEUE_BLOCK,
     ClipActions,
     EnvSpec,
-    EvoacError,
     action_bounds,
     env_dims,
     episode_returns,
@@ -32,6 +31,7 @@ from evoac.envs import (
     specs,
 )
 from evoac.envs.rollouts import _any_lane, _write_row
+from evoac.errors import EvoacError
 from evoac.interop import make_gymnasium_env
 
 

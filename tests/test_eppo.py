@@ -6,16 +6,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac import algorithm, api
-from evoac.envs import make_env
-from evoac.hybrids import (
+from evoac import api
+from evoac.algorithms import algorithm
+from evoac.algorithms.hybrids import (
     Composition,
     EvolutionaryHybrid,
     VanillaHybrid,
     pooled_return_mean,
 )
-from evoac.ppo import NO_RETURN, PPO
-from evoac.registry import build_config, get_entry, resolve_preset
+from evoac.algorithms.ppo import NO_RETURN, PPO
+from evoac.algorithms.registry import build_config, get_entry, resolve_preset
+from evoac.envs import make_env
 from evoac.runner import RunConfig, train
 
 

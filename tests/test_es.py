@@ -5,8 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac.envs import EvoacError
-from evoac.strategies import (
+from evoac.algorithms.strategies import (
     BestES,
     WeightedES,
     centered_rank_shaping,
@@ -15,6 +14,7 @@ from evoac.strategies import (
     raw_shaping,
     zscore_shaping,
 )
+from evoac.errors import EvoacError
 
 MEAN = np.array([0.1, -0.2, 0.3], np.float32)
 EPS = np.array([[1.0, 0.5, -1.0], [-0.5, 2.0, 0.0], [0.3, -0.7, 1.2], [-1.5, 0.1, 0.4]], np.float32)
@@ -193,8 +193,8 @@ def test_strategy_same_in_python_loop_and_lax_scan(es):
 def test_candidates_taking_turns_on_lanes_score_as_one_lane_each():
     import dataclasses
 
+    from evoac.algorithms.registry import build_config, get_entry
     from evoac.envs import make_env
-    from evoac.registry import build_config, get_entry
 
     env, env_params, spec = make_env("CartPole-v0")
     config = build_config("es", "paper")

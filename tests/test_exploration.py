@@ -12,8 +12,10 @@ import pytest
 from flax import serialization
 
 from evoac import exploration, networks
+from evoac.algorithms.es import ES, ESConfig
+from evoac.algorithms.hybrids import EA2CConfig, EvolutionaryA2C, VanillaEA2C, VanillaEA2CConfig
+from evoac.algorithms.registry import ALGORITHMS, build_config
 from evoac.envs import make_env, rollout
-from evoac.es import ES, ESConfig
 from evoac.exploration import (
     Moments,
     archive_init,
@@ -27,9 +29,7 @@ from evoac.exploration import (
     tied_centered_ranks,
     update_obs_stats,
 )
-from evoac.hybrids import EA2CConfig, EvolutionaryA2C, VanillaEA2C, VanillaEA2CConfig
 from evoac.policy import load_run
-from evoac.registry import ALGORITHMS, build_config
 from evoac.runner import RunConfig, train
 
 RNG = np.random.default_rng(0)
@@ -292,8 +292,8 @@ def test_exploration_makes_ea2c_leave_the_mountaincar_plateau():
 
 
 def test_reproduce_falls_back_to_paper_for_algorithms_without_the_preset(tmp_path):
-    from evoac.envs import EvoacError
-    from evoac.reproduce import reproduce
+    from evoac.errors import EvoacError
+    from evoac.experiments.reproduce import reproduce
 
     reproduce(
         "MountainCar-v0",
@@ -312,7 +312,7 @@ def test_reproduce_falls_back_to_paper_for_algorithms_without_the_preset(tmp_pat
 
 
 def test_reproduce_on_mountaincar_runs_the_paper_presets_beside_the_exploration_ones(tmp_path):
-    from evoac.reproduce import reproduce
+    from evoac.experiments.reproduce import reproduce
 
     reproduce(
         "MountainCar-v0",
@@ -320,11 +320,13 @@ def test_reproduce_on_mountaincar_runs_the_paper_presets_beside_the_exploration_
         out=tmp_path / "r",
         algorithms=("a2c", "es"),
         max_episodes=50,
+        max_steps=2000,
         variants=("sampled",),
         progress=False,
     )
     assert _runs_in_table(tmp_path / "r") == [
         ("a2c", "paper"),
+        ("a2c", "rlzoo"),
         ("es", "paper"),
         ("es", "mountaincar"),
     ]

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from gymnasium.envs.classic_control import CartPoleEnv
 
-from evoac import gym_vector
-from evoac.algorithm import step_bounds
+from evoac.algorithms.algorithm import step_bounds
+from evoac.algorithms.registry import ALGORITHMS, build_config, get_entry
 from evoac.cli import main
-from evoac.envs import EvoacError, episode_returns, get_env_spec, host, make_env
+from evoac.envs import episode_returns, get_env_spec, gym_vector, host, make_env
 from evoac.envs.host import HostEnvError
-from evoac.registry import ALGORITHMS, build_config, get_entry
+from evoac.errors import EvoacError
 from evoac.runner import CHECKPOINT_FILE, RunConfig, Trainer, resume, run_trainer, train
 
 
@@ -55,7 +55,7 @@ def fresh_counter():
 
 
 def small_config(algo: str):
-    from evoac.a2c import NSTEP_ONLY
+    from evoac.algorithms.a2c import NSTEP_ONLY
 
     fields = {f.name for f in dataclasses.fields(get_entry(algo).config_cls)}
     if "mode" in fields:  # an A2C learner in its episodic mode reads no rollout fields

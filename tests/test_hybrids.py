@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from evoac.a2c import A2C, A2CConfig
-from evoac.algorithm import Algorithm, Learner
-from evoac.envs import EvoacError
-from evoac.hybrids import (
+from evoac.algorithms.a2c import A2C, A2CConfig
+from evoac.algorithms.algorithm import Algorithm, Learner
+from evoac.algorithms.hybrids import (
     Composition,
     EA2CConfig,
     EvolutionaryA2C,
@@ -21,7 +20,8 @@ from evoac.hybrids import (
     VanillaHybrid,
     project,
 )
-from evoac.registry import build_config, default_budget, get_entry
+from evoac.algorithms.registry import build_config, default_budget, get_entry
+from evoac.errors import EvoacError
 from evoac.runner import RunConfig, train
 
 
@@ -283,7 +283,7 @@ def protocol_members(protocol: type) -> set[str]:
     """The attributes and methods a protocol declares, its protocol bases' included."""
     names = set()
     for cls in protocol.__mro__:
-        if getattr(cls, "_is_protocol", False) and cls.__module__ == "evoac.algorithm":
+        if getattr(cls, "_is_protocol", False) and cls.__module__ == "evoac.algorithms.algorithm":
             names |= set(cls.__dict__.get("__annotations__", {}))
             names |= {n for n, v in cls.__dict__.items() if callable(v) and not n.startswith("_")}
     return names

@@ -17,7 +17,7 @@ import jax
 import numpy as np
 import pytest
 
-from evoac import cli, networks
+from evoac import cli, distributions
 from evoac.envs import action_bounds, gymnasium_twins, make_env, rollout
 from evoac.interop import evaluate_run, make_gymnasium_env
 from evoac.policy import load_run
@@ -32,7 +32,7 @@ def test_same_start_state_same_return_in_gymnasium_and_gymnax(trained):
         params = run.params_of(seed)
 
         def greedy(obs, key, params=params):
-            return networks.act(run.algorithm.actor, params, obs, key, greedy=True)
+            return distributions.act(run.algorithm.actor, params, obs, key, greedy=True)
 
         keys = jax.random.split(jax.random.PRNGKey(seed), 30)
         episodes = jax.jit(jax.vmap(lambda k: rollout(env, env_params, greedy, k, spec.horizon)))

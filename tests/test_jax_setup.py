@@ -58,7 +58,7 @@ def report(setup: str, **environ: str) -> dict:
 
 
 def test_importing_evoac_sets_no_flag_and_patches_nothing():
-    result = report("import evoac, evoac.cli, evoac.envs, evoac.registry, evoac.runner")
+    result = report("import evoac, evoac.cli, evoac.envs, evoac.algorithms.registry, evoac.runner")
     assert result["environ_unchanged"]
     assert result["xla_flags"] is None
     assert result["devices"] == 1

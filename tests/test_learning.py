@@ -2,7 +2,7 @@
 
 import pytest
 
-from evoac.registry import default_budget
+from evoac.algorithms.registry import default_budget
 from evoac.runner import RunConfig, train
 
 

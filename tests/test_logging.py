@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 from evoac import cli
-from evoac.envs import EvoacError
-from evoac.registry import build_config
+from evoac.algorithms.registry import build_config
+from evoac.errors import EvoacError
 from evoac.runner import History, RunConfig, curves_csv, resume, train
 from evoac.runner.history import CurvesFile
 from evoac.runner.loggers import LogSettings, _row_quantiles, iteration_scalars

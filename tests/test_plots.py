@@ -5,7 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evoac import analysis, plots
+from evoac import analysis
+from evoac.analysis import plots
 
 
 def _run(algo: str, seeds: int = 2, iterations: int = 120, stop: dict | None = None, **summary):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import evoac
-from evoac.envs import EvoacError
+from evoac.errors import EvoacError
 
 
 def test_load_policy_is_a_plain_numpy_callable(trained):

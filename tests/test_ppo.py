@@ -9,10 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evoac import algorithm
+from evoac.algorithms import algorithm
+from evoac.algorithms.ppo import NO_RETURN, PPO, PPOConfig, clipped_surrogate, gae
+from evoac.algorithms.registry import build_config
 from evoac.envs import make_env
-from evoac.ppo import NO_RETURN, PPO, PPOConfig, clipped_surrogate, gae
-from evoac.registry import build_config
 
 
 def make_ppo(env_id="CartPole-v1", horizon=None, **overrides):
@@ -261,7 +261,7 @@ def test_a_run_through_the_runner(tmp_path):
 
 
 def test_a_hybrid_drives_ppo_through_the_learner_members():
-    from evoac.hybrids import Composition, VanillaHybrid, VanillaSettings
+    from evoac.algorithms.hybrids import Composition, VanillaHybrid, VanillaSettings
 
     @dataclasses.dataclass(frozen=True)
     class VanillaPPOConfig(VanillaSettings, PPOConfig):
@@ -318,7 +318,7 @@ def test_norm_reward_divides_by_the_running_std_of_each_envs_discounted_return()
 
 def test_ppo_without_a_preset_takes_its_envs_tuned_one(tmp_path, capsys):
     from evoac import cli
-    from evoac.registry import resolve_preset
+    from evoac.algorithms.registry import resolve_preset
 
     assert build_config("ppo", env_id="Pendulum-v1") == build_config("ppo", "pendulum")
     assert build_config("ppo", env_id="CartPole-v1") == PPOConfig()
@@ -380,8 +380,8 @@ def test_ortho_init_gives_sb3s_orthogonal_layers_and_gains():
 
 
 def test_schedules_anneal_over_the_runs_iterations_and_the_clip_range_too(tmp_path):
+    from evoac.algorithms.ppo import remaining
     from evoac.config import FieldError
-    from evoac.ppo import remaining
     from evoac.runner import RunConfig, Trainer
 
     with pytest.raises(FieldError, match="anneal_iterations=0 .* resolved when a run is planned"):

@@ -2,9 +2,7 @@
 
 import pytest
 
-from evoac.config import validate
-from evoac.envs import EvoacError
-from evoac.registry import (
+from evoac.algorithms.registry import (
     ALGORITHMS,
     build_config,
     candidate_actions,
@@ -12,6 +10,8 @@ from evoac.registry import (
     variant_overrides,
     variants,
 )
+from evoac.config import validate
+from evoac.errors import EvoacError
 
 
 @pytest.mark.parametrize("name", list(ALGORITHMS))
@@ -55,7 +55,7 @@ def test_variants_follow_the_setting_that_makes_candidates_act_greedily():
 
 @pytest.mark.parametrize("name", list(ALGORITHMS))
 def test_a_run_naming_no_preset_gets_the_papers_on_its_envs_and_the_zoos_elsewhere(name):
-    from evoac.registry import DEFAULT_PRESET, resolve_preset
+    from evoac.algorithms.registry import DEFAULT_PRESET, resolve_preset
 
     entry = get_entry(name)
     defaults = entry.book.defaults
@@ -85,7 +85,7 @@ def test_the_default_budget_and_preset_follow_the_env_and_named_ones_win():
 
 
 def test_a_preset_resolves_to_its_envs_entry_and_refuses_envs_it_does_not_cover():
-    from evoac.registry import default_budget, preset_entry
+    from evoac.algorithms.registry import default_budget, preset_entry
 
     assert build_config("ppo", "rlzoo", env_id="CartPole-v0").num_steps == 32  # CartPole-v1's
     assert build_config("ppo", "rlzoo", env_id="gymnasium/Acrobot-v1").num_steps == 256
@@ -99,7 +99,7 @@ def test_a_preset_resolves_to_its_envs_entry_and_refuses_envs_it_does_not_cover(
 
 
 def test_an_algorithm_registered_without_a_preset_file_has_its_defaults_as_paper(tmp_path):
-    from evoac.presets import load
+    from evoac.algorithms.presets import load
 
     book = load("my-own-algo", tmp_path / "none.toml")
     entry = book.entry("paper", "CartPole-v1")

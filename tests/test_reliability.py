@@ -20,9 +20,10 @@ import jax.numpy as jnp
 import pytest
 
 from evoac import cli
+from evoac.algorithms.registry import ALGORITHMS, build_config
 from evoac.config import from_dict, validate
-from evoac.envs import EvoacError, make_env
-from evoac.registry import ALGORITHMS, build_config
+from evoac.envs import make_env
+from evoac.errors import EvoacError
 from evoac.runner import (
     CHECKPOINT_FILE,
     RunConfig,

@@ -6,10 +6,10 @@ import sys
 import numpy as np
 import pytest
 
-from evoac import cli, survival
-from evoac.analysis import load_run
-from evoac.reproduce import TABLE_COLUMNS, report, reproduce
-from evoac.survival import UNITS
+from evoac import cli
+from evoac.analysis import load_run, survival
+from evoac.analysis.survival import UNITS
+from evoac.experiments.reproduce import TABLE_COLUMNS, report, reproduce
 
 FIGURES_PER_RUN = ("episodes", "iterations")
 # (algo, variant) of the runs: both variants where candidates choose, else the one there is.
@@ -77,7 +77,7 @@ def test_reproduce_writes_a_row_per_run_and_unit_with_the_censored_statistics(
 def test_a_preset_counted_in_steps_runs_its_step_budget_at_marks_beside_the_paper(tmp_path):
     """CartPole-v0's default: the paper's episodic A2C beside rl-zoo's n-step A2C, this one on
     its own step budget, evaluated at STEP_EVAL_MARKS marks, and both in steps too."""
-    from evoac.reproduce import DEFAULT_PRESETS
+    from evoac.experiments.reproduce import DEFAULT_PRESETS
 
     assert DEFAULT_PRESETS["CartPole-v0"] == "paper,rlzoo"
     reproduce(
@@ -180,7 +180,7 @@ def test_plot_redraws_from_saved_results_only(small_reproduction, tmp_path):
 
 
 def test_report_rejects_a_directory_that_is_not_a_run(tmp_path):
-    from evoac.envs import EvoacError
+    from evoac.errors import EvoacError
 
     with pytest.raises(EvoacError, match="not a finished evoac run"):
         report([tmp_path], tmp_path / "out")

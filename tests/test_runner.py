@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from evoac.envs import EvoacError
-from evoac.registry import build_config
+from evoac.algorithms.registry import build_config
+from evoac.errors import EvoacError
 from evoac.runner import (
     CURVE_COLUMNS,
     History,

@@ -8,16 +8,16 @@ import numpy as np
 import pytest
 from evosax.core.optimizer import clipup as evosax_clipup
 
-from evoac.cli import main
-from evoac.envs import EvoacError
-from evoac.registry import build_config
-from evoac.strategies import (
+from evoac.algorithms.registry import build_config
+from evoac.algorithms.strategies import (
     EVOSAX_STRATEGIES,
     EvosaxES,
     clipup,
     make_strategy,
     strategy_names,
 )
+from evoac.cli import main
+from evoac.errors import EvoacError
 
 NUM_DIMS = 6
 TARGET = jnp.linspace(-1.0, 1.0, NUM_DIMS)
@@ -199,7 +199,7 @@ def test_clipup_takes_evosax_steps_without_its_deprecated_global_norm():
 
 
 def test_augmented_rs_steps_as_sb3_contribs_ars():
-    from evoac.strategies import AugmentedRandomSearch
+    from evoac.algorithms.strategies import AugmentedRandomSearch
 
     ars = AugmentedRandomSearch(population_size=8, std=0.1, learning_rate=0.02, top=2)
     state = ars.init(jax.random.PRNGKey(0), jnp.arange(5, dtype=jnp.float32))

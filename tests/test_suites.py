@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from evoac import cli
-from evoac.suites import EPPO, SUITES
+from evoac.experiments.suites import EPPO, SUITES
 
 MCC = "MountainCarContinuous-v0"
 

@@ -2,7 +2,7 @@
 
 import pytest
 
-from evoac import survival
+from evoac.analysis import survival
 
 
 def test_solved_is_read_at_common_marks_of_training_episodes(make_run):

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from evoac import sweep
 from evoac.cli import main
-from evoac.envs import EvoacError
-from evoac.sweep.spec import check_spec, parse_values
+from evoac.errors import EvoacError
+from evoac.experiments import sweep
+from evoac.experiments.sweep.spec import check_spec, parse_values
 
 # 4 configurations x 100 seeds, a tiny budget. One device per trial, so that a trial splits
 # its seeds alike in this two-device process and in a one-core worker (the split changes

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import pytest
 
-from evoac import sweep
 from evoac.api import configure
 from evoac.cli import main
+from evoac.experiments import sweep
+from evoac.experiments.sweep.tune import intermediate_values
 from evoac.runner import train
-from evoac.sweep.tune import intermediate_values
 
 # 6 trials of a2c's actor_lr on held-out seeds, 10 evaluations each, median pruning.
 SPEC = {

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from evoac import verdict
+from evoac.experiments import verdict
 
 
 def paper_runs(make_run, ea2c_hits):

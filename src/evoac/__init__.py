@@ -16,7 +16,7 @@ __version__ = "0.1.0"
 
 # Lazy, so that `import evoac` stays cheap (no JAX) until one of them is asked for.
 _LAZY = {
-    "EvoacError": "evoac.envs",
+    "EvoacError": "evoac.errors",
     "Run": "evoac.api",
     "load_policy": "evoac.policy",
     "load_run": "evoac.api",

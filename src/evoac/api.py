@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from evoac.algorithms.registry import build_config, default_budget, get_entry, resolve_preset
 from evoac.config import FieldError, validate
-from evoac.envs import EvoacError
+from evoac.errors import EvoacError
 from evoac.policy import PARAMS_FILE, Policy, TrainedRun, trained_run
-from evoac.registry import build_config, default_budget, get_entry, resolve_preset
 from evoac.runner import (
     RUN_FILES,
     RunConfig,

@@ -14,7 +14,7 @@ import typing
 from collections.abc import Callable
 from typing import Any
 
-from evoac.envs import EvoacError
+from evoac.errors import EvoacError
 
 
 class FieldError(EvoacError):

@@ -26,7 +26,8 @@ import numpy as np
 
 from evoac import networks
 from evoac.config import FieldError, option
-from evoac.envs import EvoacError, box_bounds, is_continuous
+from evoac.envs import box_bounds, is_continuous
+from evoac.errors import EvoacError
 
 Apply = Callable[[Any, Any, jax.Array], jax.Array]
 """`apply(net, variables, obs) -> outputs`: `networks.apply`, `networks.forward`, ..."""
@@ -494,3 +495,19 @@ def for_action_space(space: Any, settings: Any = None) -> Categorical | Diagonal
 def for_env(env: Any, env_params: Any, settings: Any = None) -> Categorical | DiagonalGaussian:
     """`for_action_space` of `env`'s action space."""
     return for_action_space(env.action_space(env_params), settings)
+
+
+def act(
+    actor: networks.MLP, params: Any, obs: jax.Array, key: jax.Array, greedy: bool
+) -> jax.Array:
+    """The action of a categorical `actor` at `obs` (algorithms act through their
+    `distribution.act`; this is the categorical shortcut for scripts and benchmarks)."""
+    return Categorical(actor.out_dim).act(actor, params, obs, key, greedy)
+
+
+def evaluation_action(
+    net: networks.MLP, variables: Any, obs: jax.Array, key: jax.Array, greedy: bool
+) -> jax.Array:
+    """`act` through `networks.forward` (multiply-adds): one policy's action over many
+    episodes."""
+    return Categorical(net.out_dim).act(net, variables, obs, key, greedy, networks.forward)

@@ -31,9 +31,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from evoac.algorithm import EXPLORE_NOVELTY_MEAN
 from evoac.config import option
 from evoac.envs import PolicyFn, rollout
+
+EXPLORE_NOVELTY_MEAN = "explore/novelty_mean"
+"""Metric: mean novelty of the iteration's behaviour descriptors (novelty search on); one of
+`evoac.algorithms.algorithm`'s metric names."""
 
 OBS_NORM = "obs_norm"
 """Name of the variable collection that holds the running observation statistics."""

@@ -19,8 +19,9 @@ from typing import Any
 import jax
 import numpy as np
 
-from evoac.envs import EvoacError, episode_returns, get_env_spec, make_env
+from evoac.envs import episode_returns, get_env_spec, make_env
 from evoac.envs.host import close_host_envs
+from evoac.errors import EvoacError
 from evoac.policy import Policy, TrainedRun, load_policy, load_run
 from evoac.runner import atomic_write
 

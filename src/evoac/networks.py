@@ -302,21 +302,3 @@ def batch_apply(net: MLP) -> Any:
 
     fn.defvjp(forward_pass, backward_pass)
     return fn
-
-
-def act(actor: MLP, params: Any, obs: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
-    """The action of a categorical `actor` at `obs` (kept for callers that predate
-    `evoac.distributions`; algorithms act through their `distribution.act`)."""
-    from evoac.distributions import Categorical
-
-    return Categorical(actor.out_dim).act(actor, params, obs, key, greedy)
-
-
-def evaluation_action(
-    net: MLP, variables: Any, obs: jax.Array, key: jax.Array, greedy: bool
-) -> jax.Array:
-    """`act` through `forward` (multiply-adds): one policy's action over many episodes
-    (kept for callers that predate `evoac.distributions`, as `act` is)."""
-    from evoac.distributions import Categorical
-
-    return Categorical(net.out_dim).act(net, variables, obs, key, greedy, forward)

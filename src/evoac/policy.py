@@ -25,9 +25,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from evoac.algorithms.registry import get_entry
 from evoac.distributions import Categorical, Distribution
-from evoac.envs import EnvSpec, EvoacError, env_dims, make_env
-from evoac.registry import get_entry
+from evoac.envs import EnvSpec, env_dims, make_env
+from evoac.errors import EvoacError
 from evoac.runner import RunConfig, read_run_config
 from evoac.runner.plan import describe_seeds
 

@@ -1,11 +1,15 @@
 """Environments: specs (id, factory, action space, horizon, thresholds, Gymnasium twin) and
 whole-episode rollouts.
 
-- `evoac.envs.specs`: `EvoacError`, `EnvSpec`, `ACTION_SPACES`, the `ENV_SPECS` registry
-  (`register_env`, `gymnasium_twins`, `get_env_spec`, `make_env`), `env_dims` and the bounds
+- `evoac.envs.specs`: `EnvSpec`, `ACTION_SPACES`, the `ENV_SPECS` registry
+  (`register_env`, `gymnasium_twins`), `env_dims` and the bounds
   helpers, the `ClipActions` wrapper, and the lazy import of seaborn (before gymnax's).
 - `evoac.envs.brax`: the `brax/NAME` specs (registered here) and `BraxEnv`, Brax behind
   gymnax's interface; Brax itself is imported only when such an env is built.
+- `evoac.envs.host`: Gymnasium envs stepped on the host (`gymnasium/ID`), and
+  `evoac.envs.gym_vector` their async worker processes (no JAX).
+- `evoac.envs.resolve`: `get_env_spec` (every `--env`: a registered id, `gymnasium/ID`,
+  `brax/NAME@BACKEND` or `package.module:make`) and `make_env`.
 - `evoac.envs.rollouts`: `Trajectory`, `rollout`, `episode_returns` and the queue of
   `queued_episode_returns`, with their `custom_vmap` helpers (`_any_lane`, `_write_row`).
 
@@ -19,20 +23,18 @@ from evoac.envs.specs import (
     ClipActions,
     EnvFactory,
     EnvSpec,
-    EvoacError,
     action_bounds,
     box_bounds,
     env_dims,
-    get_env_spec,
     gymnasium_twins,
     is_continuous,
-    make_env,
     register_env,
 )
 
 # isort: split
 # specs first: it defers seaborn's import before anything imports gymnax.
 from evoac.envs.brax import BRAX_SPECS
+from evoac.envs.resolve import get_env_spec, make_env
 from evoac.envs.rollouts import (
     QUEUE_BLOCK,
     QUEUE_MIN_LANES,
@@ -53,7 +55,6 @@ __all__ = [
     "ClipActions",
     "EnvFactory",
     "EnvSpec",
-    "EvoacError",
     "PolicyFn",
     "Trajectory",
     "action_bounds",

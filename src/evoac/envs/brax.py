@@ -26,7 +26,8 @@ import jax.numpy as jnp
 from flax import struct
 from gymnax.environments import environment, spaces
 
-from evoac.envs.specs import EnvSpec, EvoacError
+from evoac.envs.specs import EnvSpec
+from evoac.errors import EvoacError
 
 PREFIX = "brax/"
 """`--env brax/NAME` steps Brax's NAME."""

@@ -47,8 +47,7 @@ from flax import struct
 from gymnax.environments import environment, spaces
 
 from evoac.envs import specs
-from evoac.envs.specs import EnvSpec, EvoacError
-from evoac.gym_vector import (
+from evoac.envs.gym_vector import (
     VECTOR_MODES,
     Call,
     EnvCallError,
@@ -56,6 +55,8 @@ from evoac.gym_vector import (
     WorkerEnvs,
     make_gymnasium,
 )
+from evoac.envs.specs import EnvSpec
+from evoac.errors import EvoacError
 
 try:  # JAX >= 0.7: a callback on the device's own buffers, with no copies into JAX arrays
     from jax.experimental.buffer_callback import buffer_callback

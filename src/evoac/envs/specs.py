@@ -21,6 +21,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from evoac.errors import EvoacError
+
 
 class _ImportOnFirstUse(types.ModuleType):
     """Stands in for a module until an attribute of it is asked for, then imports it."""
@@ -50,11 +52,6 @@ import gymnax  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-
-class EvoacError(ValueError):
-    """Bad user input; the CLI prints its message on one line and exits 2."""
-
 
 ACTION_SPACES = ("discrete", "continuous")
 """Action spaces an `EnvSpec` may declare: discrete (a categorical policy) or continuous (a
@@ -279,7 +276,7 @@ def register_env(
             "confirm_episodes": confirm_episodes,
             "gymnasium_id": gymnasium_id,
         }
-        spec = _user_env_spec(env_id, make, settings, f"register_env({env_id!r})")
+        spec = user_env_spec(env_id, make, settings, f"register_env({env_id!r})")
     if spec.id in ENV_SPECS and not replace:
         raise EvoacError(
             f"environment {spec.id!r} is already registered; pass replace=True to replace it"
@@ -288,7 +285,7 @@ def register_env(
     return spec
 
 
-def _user_env_spec(env_id: Any, make: Any, settings: dict, where: str) -> EnvSpec:
+def user_env_spec(env_id: Any, make: Any, settings: dict, where: str) -> EnvSpec:
     """The spec of a user's `make() -> (env, env_params)`, checked; errors start `where`."""
     if not isinstance(env_id, str) or not env_id.strip() or env_id != env_id.strip():
         raise EvoacError(f"{where}: the env id must be a non-empty string without spaces")
@@ -382,79 +379,6 @@ _MEANING = {
 def gymnasium_twins() -> list[EnvSpec]:
     """The registered specs that have a Gymnasium twin (`gymnasium_id` set)."""
     return [spec for spec in ENV_SPECS.values() if spec.gymnasium_id is not None]
-
-
-def get_env_spec(env_id: str) -> EnvSpec:
-    """The spec of `env_id`: every `--env` is resolved here.
-
-    A registered id (the `brax/NAME` ones among them); else `gymnasium/ID`, Gymnasium's `ID`
-    stepped on the host (`evoac.envs.host`); else `brax/NAME@BACKEND`, a Brax env on another
-    physics backend (`evoac.envs.brax`); else `package.module:make`, whose module is imported
-    and whose `make` is registered under that id on first use (its `USER_ENV_SETTINGS` read
-    from attributes of `make`); else a one-line EvoacError listing the valid ids.
-    """
-    spec = ENV_SPECS.get(env_id)
-    from evoac.envs import brax, host  # they import this module
-
-    if spec is None and isinstance(env_id, str) and env_id.startswith(host.PREFIX):
-        return host.gymnasium_spec(env_id)
-    if spec is None and isinstance(env_id, str) and env_id.startswith(brax.PREFIX):
-        return brax.brax_spec(env_id)
-    if spec is None and isinstance(env_id, str) and ":" in env_id:
-        spec = _register_from_module(env_id)
-    if spec is None:
-        raise EvoacError(
-            f"unknown environment {env_id!r}; valid ids: {', '.join(ENV_SPECS)}, "
-            "gymnasium/ID for any Gymnasium env stepped on the host, brax/NAME@BACKEND, or "
-            "package.module:make for your own JAX env"
-        )
-    return spec
-
-
-def _register_from_module(env_id: str) -> EnvSpec:
-    """Import `package.module`, take its `make`, register it as `env_id`."""
-    where = f"--env {env_id!r}"
-    module_name, _, attribute = env_id.partition(":")
-    if not module_name or not attribute.isidentifier():
-        raise EvoacError(f"{where} is not of the form package.module:make")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        raise EvoacError(
-            f"{where}: no module {err.name!r}; is the directory holding it on PYTHONPATH?"
-        ) from None
-    except Exception as err:  # the user's code: one line, naming it
-        raise EvoacError(
-            f"{where}: importing {module_name} raised {type(err).__name__}: {err}"
-        ) from None
-    make = getattr(module, attribute, None)
-    if make is None:
-        raise EvoacError(f"{where}: module {module_name} has no {attribute!r}")
-    if getattr(make, "solve_score", None) is None:
-        raise EvoacError(
-            f"{where}: set {attribute}.solve_score (the evaluation mean that counts as "
-            f"solved) in {module_name}, or register the env with evoac.register_env"
-        )
-    settings = {name: getattr(make, name, None) for name in USER_ENV_SETTINGS}
-    settings["confirm_episodes"] = settings["confirm_episodes"] or 0
-    settings["description"] = settings["description"] or f"{env_id}, a user's JAX env"
-    return register_env(_user_env_spec(env_id, make, settings, where))
-
-
-def make_env(env_id: str, vector_mode: str = "sync") -> tuple[Any, Any, EnvSpec]:
-    """Return `(env, env_params, spec)`: `spec.make()` of `env_id`, its horizon applied;
-    `vector_mode` `async` steps a `gymnasium/ID` env in worker processes (`evoac.envs.host`)."""
-    spec = get_env_spec(env_id)
-    if vector_mode != "sync":
-        from evoac.envs import host
-
-        if not env_id.startswith(host.PREFIX):
-            raise EvoacError(
-                f"--vector-mode {vector_mode} applies to gymnasium/ID envs; --env {env_id} "
-                "is stepped in JAX"
-            )
-        spec = host.gymnasium_spec(env_id, vector_mode)
-    return (*spec.make(), spec)
 
 
 def is_continuous(space: Any) -> bool:

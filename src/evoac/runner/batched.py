@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evoac.algorithms.registry import get_entry, resolve_preset
 from evoac.config import FieldError, apply_overrides, validate
-from evoac.envs import EvoacError
-from evoac.registry import get_entry, resolve_preset
+from evoac.errors import EvoacError
 from evoac.runner import rundir
 from evoac.runner.compile import Trainer
 from evoac.runner.driver import partial_summary

@@ -22,12 +22,13 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from evoac.algorithm import Algorithm, missing_members
+from evoac.algorithms.algorithm import Algorithm, missing_members
+from evoac.algorithms.registry import get_entry
 from evoac.config import validate
-from evoac.envs import EvoacError, host, make_env
+from evoac.envs import host, make_env
 from evoac.envs.host import HostEnvPool
+from evoac.errors import EvoacError
 from evoac.jax_setup import unsplit_cpu_hint
-from evoac.registry import get_entry
 from evoac.runner.plan import Plan, RunConfig, check_seeds
 from evoac.runner.program import Program, SeedCarry
 
@@ -114,7 +115,7 @@ class Trainer(Program):
         if not isinstance(algorithm, Algorithm):  # a registration that misses the contract
             raise EvoacError(
                 f"{run.algo} builds a {type(algorithm).__name__}, which is not an "
-                f"evoac.algorithm.Algorithm: it lacks "
+                f"evoac.algorithms.algorithm.Algorithm: it lacks "
                 f"{', '.join(missing_members(algorithm, Algorithm))}"
             )
         plan = Plan.make(run, algorithm, spec)

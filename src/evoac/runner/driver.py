@@ -14,9 +14,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evoac.algorithms.registry import build_config, resolve_preset
 from evoac.config import validate
-from evoac.envs import EvoacError
-from evoac.registry import build_config, resolve_preset
+from evoac.errors import EvoacError
 from evoac.runner import rundir
 from evoac.runner.compile import Trainer
 from evoac.runner.history import CurvesFile, History

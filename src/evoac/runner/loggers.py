@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from evoac.envs import EvoacError
+from evoac.errors import EvoacError
 from evoac.runner.rundir import config_digest
 
 LOG_BACKENDS = ("tensorboard", "wandb")

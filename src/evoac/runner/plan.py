@@ -16,7 +16,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from evoac.algorithm import step_bounds
+from evoac.algorithms.algorithm import step_bounds
 from evoac.config import FieldError, option
 from evoac.envs import EnvSpec
 

@@ -18,7 +18,7 @@ from jax.extend.core import jaxpr_as_fun
 from jax.sharding import PartitionSpec as P
 
 from evoac import networks
-from evoac.algorithm import (
+from evoac.algorithms.algorithm import (
     TRAIN_EPISODES,
     TRAIN_RETURN_MAX,
     TRAIN_RETURN_MEAN,

@@ -29,9 +29,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from evoac.algorithms.registry import get_entry
 from evoac.config import from_dict, to_dict
-from evoac.envs import EvoacError
-from evoac.registry import get_entry
+from evoac.errors import EvoacError
 from evoac.runner.compile import Trainer
 from evoac.runner.history import ROW_COLUMNS, CurvesFile, History, empty_columns
 from evoac.runner.plan import RunConfig

@@ -7,8 +7,8 @@ import jax
 import numpy as np
 
 from evoac import analysis
+from evoac.algorithms.registry import candidate_actions, variants
 from evoac.envs import EnvSpec
-from evoac.registry import candidate_actions, variants
 from evoac.runner.compile import Trainer
 from evoac.runner.history import History
 from evoac.runner.program import SeedCarry

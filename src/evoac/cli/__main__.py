@@ -1,0 +1,5 @@
+"""`python -m evoac.cli`, as `python -m evoac`."""
+
+from evoac.cli import main
+
+main()
