@@ -23,14 +23,25 @@ from evoac import cli
 from evoac.envs.specs import ENV_SPECS
 from evoac.interop import RENDER_EXTRA
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+
+
+def doc_pages() -> list[Path]:
+    """The README, then the docs site's pages in the order of its nav (mkdocs.yml)."""
+    nav = re.findall(r":\s*(\S+\.md)\s*$", (ROOT / "mkdocs.yml").read_text(), flags=re.M)
+    return [README, *(ROOT / "docs" / page for page in nav)]
 
 
 def readme_section(title: str) -> str:
-    text = README.read_text()
-    start = text.index(f"\n## {title}\n")
-    end = text.find("\n## ", start + 1)
-    return text[start : end if end > 0 else None]
+    """The section `## title` of the README or of the docs page that holds it."""
+    for page in doc_pages():
+        text = page.read_text()
+        start = text.find(f"\n## {title}\n")
+        if start >= 0:
+            end = text.find("\n## ", start + 1)
+            return text[start : end if end > 0 else None]
+    raise AssertionError(f"no section {title!r} in the README or the docs")
 
 
 def code_blocks(section: str, language: str) -> list[str]:
@@ -176,7 +187,7 @@ def test_every_python_block_of_the_readme_runs_as_written(readme_run):
     """In order, in one namespace (as a notebook's cells), in a fresh process, where the
     README's training command ran."""
     cwd, _, _ = readme_run
-    blocks = python_blocks(README.read_text())
+    blocks = [block for page in doc_pages() for block in python_blocks(page.read_text())]
     assert any("evoac.train(" in code for _, code in blocks)
     assert any("evoac.load_policy(" in code for _, code in blocks)
     src = str(Path(evoac.__file__).resolve().parents[1])
