@@ -186,6 +186,19 @@ def test_report_rejects_a_directory_that_is_not_a_run(tmp_path):
         report([tmp_path], tmp_path / "out")
 
 
+def test_a_budget_below_one_iteration_of_any_algorithm_is_refused_before_training(tmp_path, capsys):
+    """ea2c's paper iteration is 250 episodes: 200 is refused in one line, nothing written,
+    though the algorithms before it in the list could train on it."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(
+            ["reproduce", "--seeds", "2", "--max-episodes", "200", "--out", str(tmp_path / "r")]
+        )
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err.count("\n") == 1, err
+    assert "--max-episodes=200 is below one iteration of ea2c" in err
+    assert not (tmp_path / "r").exists()
+
+
 def test_reproduce_rejects_an_unknown_preset_before_training(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["reproduce", "--preset", "nope", "--out", str(tmp_path / "r")])

@@ -481,8 +481,10 @@ def train_jobs(
     """Train `jobs` (RunConfig, algorithm config, run directory) one after the other into
     `out`, reusing or resuming runs already there (`overwrite`: retraining them), each next
     program compiling while the run before it trains."""
-    from evoac.runner import compile_ahead, make_progress, train
+    from evoac.runner import Trainer, compile_ahead, make_progress, train
 
+    for run, config, _ in jobs:  # every budget and seed list checked before anything is written
+        Trainer(run, config)
     if not overwrite:
         _check_reusable(out, list(jobs))
     out = prepare_out_dir(out)
