@@ -44,8 +44,8 @@ import evoac
 evoac.configure_jax()
 
 from evoac import distributions  # noqa: E402
-from evoac.algorithms.hybrids import EvolutionaryA2C  # noqa: E402
-from evoac.algorithms.registry import build_config  # noqa: E402
+from evoac.algorithms.hybrids import EvolutionaryHybrid  # noqa: E402
+from evoac.algorithms.registry import build_config, get_entry  # noqa: E402
 from evoac.envs import make_env  # noqa: E402
 
 
@@ -79,7 +79,7 @@ def fastest_call_s(fn: Callable, *args: Any, calls: int) -> float:
     return best
 
 
-def trained_population(algo: EvolutionaryA2C, generations: int, key: jax.Array) -> Any:
+def trained_population(algo: EvolutionaryHybrid, generations: int, key: jax.Array) -> Any:
     """The learners one seed trains in generation `generations` (0: the first population)."""
     init_key, loop_key = jax.random.split(key)
 
@@ -92,7 +92,7 @@ def trained_population(algo: EvolutionaryA2C, generations: int, key: jax.Array) 
     return algo.population(jax.jit(run)(init_key))
 
 
-def report(algo: EvolutionaryA2C, generations: int, calls: int) -> None:
+def report(algo: EvolutionaryHybrid, generations: int, calls: int) -> None:
     """Time one A2C step of the population after `generations` generations and print it."""
     a2c, size, horizon = algo.a2c, algo.config.population_size, algo.horizon
     members = trained_population(algo, generations, jax.random.PRNGKey(0))
@@ -179,7 +179,7 @@ def main() -> None:
         parser.error(f"--generations {opts.generations!r}: counts must be 0 or more")
 
     env, env_params, spec = make_env("CartPole-v0")
-    algo = EvolutionaryA2C(build_config("ea2c", "paper"), env, env_params, spec.horizon)
+    algo = get_entry("ea2c").build(build_config("ea2c", "paper"), env, env_params, spec.horizon)
     for count in counts:
         report(algo, count, opts.calls)
 

@@ -69,10 +69,10 @@ def test_every_algorithm_satisfies_the_contract(name, env_id, request):
     host = {key: np.asarray(metrics[key]) for key in required}
     assert all(value.shape == (2, 2) for value in host.values())  # [seed, iteration]
     episodes, steps = host[TRAIN_EPISODES], host[TRAIN_STEPS]
-    fewest, most = algorithm.step_bounds(algo, spec.horizon)
+    fewest, most = algo.step_range
     assert ((fewest <= steps) & (steps <= most)).all() and (8 * episodes <= steps).all()
     # Fixed-length rollouts (PPO and its hybrids) count only the episodes that ended in them.
-    if not hasattr(getattr(algo, "learner", algo), "steps_per_iteration"):
+    if not getattr(algo, "learner", algo).steps_per_iteration:
         np.testing.assert_array_equal(episodes, algo.episodes_per_iteration)
         assert (steps <= spec.horizon * episodes).all()
     assert (host[TRAIN_RETURN_MEAN] <= host[TRAIN_RETURN_MAX] + 1e-4).all()

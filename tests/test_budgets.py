@@ -85,6 +85,7 @@ class ConstantSteps:
     (it runs 1): the shape of a PPO iteration (num_envs x num_steps, episodes vary)."""
 
     steps_per_iteration = 64
+    step_range = (64, 64)
     episodes_per_iteration = 5
 
     def __init__(self, *args):

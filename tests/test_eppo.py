@@ -129,7 +129,7 @@ def test_eppo_hybrids_run_on_pendulum(algo):
     assert summary["preset"] == "pendulum"
     env, env_params, spec = make_env("Pendulum-v1")
     config = build_config(algo, "pendulum", {"population_size": 4})
-    most = algorithm.step_bounds(get_entry(algo).build(config, env, env_params, 200), 200)[1]
+    most = get_entry(algo).build(config, env, env_params, 200).step_range[1]
     for seed in summary["per_seed"]:  # stopped after the iteration that reached the budget
         assert 20_000 <= seed["train_steps"] < 20_000 + most
         assert np.isfinite(seed["final_eval_return"])

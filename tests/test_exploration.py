@@ -12,9 +12,10 @@ import pytest
 from flax import serialization
 
 from evoac import exploration, networks
+from evoac.algorithms.a2c import A2C
 from evoac.algorithms.es import ES, ESConfig
-from evoac.algorithms.hybrids import EA2CConfig, EvolutionaryA2C, VanillaEA2C, VanillaEA2CConfig
-from evoac.algorithms.registry import ALGORITHMS, build_config
+from evoac.algorithms.hybrids import Composition, EvolutionaryHybrid, VanillaHybrid
+from evoac.algorithms.registry import ALGORITHMS, EA2CConfig, VanillaEA2CConfig, build_config
 from evoac.envs import make_env, rollout
 from evoac.exploration import (
     Moments,
@@ -31,6 +32,9 @@ from evoac.exploration import (
 )
 from evoac.policy import load_run
 from evoac.runner import RunConfig, train
+
+VanillaEA2C = Composition(VanillaHybrid, A2C)
+EvolutionaryA2C = Composition(EvolutionaryHybrid, A2C)
 
 RNG = np.random.default_rng(0)
 ARCHIVE = RNG.normal(size=(7, 3)).astype(np.float32) * np.array([1.0, 10.0, 0.1], np.float32)

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 from gymnasium.envs.classic_control import CartPoleEnv
 
-from evoac.algorithms.algorithm import step_bounds
 from evoac.algorithms.registry import ALGORITHMS, build_config, get_entry
 from evoac.cli import main
 from evoac.envs import episode_returns, get_env_spec, gym_vector, host, make_env
@@ -92,9 +91,9 @@ def test_every_algorithm_counts_the_steps_the_host_took(algo, tmp_path):
     built = get_entry(algo).build(config, *make_env(ENV_ID)[:2], 60)
     per_iteration = built.episodes_per_iteration
     budget = {"max_episodes": 16 * per_iteration, "eval_every": 8 * per_iteration}
-    fixed_rollouts = hasattr(getattr(built, "learner", built), "steps_per_iteration")
+    fixed_rollouts = getattr(built, "learner", built).steps_per_iteration > 0
     if fixed_rollouts:  # PPO and its hybrids: a step budget of whole iterations
-        steps = max(4 * 2 * 30, 2 * step_bounds(built, 60)[0])
+        steps = max(4 * 2 * 30, 2 * built.step_range[0])
         budget = {"max_episodes": 0, "max_steps": steps, "eval_every": 2 * per_iteration}
     run = dataclasses.replace(RUN, algo=algo, **budget)
     summary = train(run, config, out=tmp_path, progress=False)
@@ -191,7 +190,7 @@ def test_num_envs_sets_the_envs_side_by_side(capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["train", "es", "--num-envs", "4", "--quiet"])
     assert exit_info.value.code == 2
-    assert "--num-envs applies to algorithms that step envs side by side" in (
+    assert "--num-envs applies to the algorithms that step envs side by side (a2c, ppo" in (
         capsys.readouterr().err
     )
 

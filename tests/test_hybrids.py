@@ -11,18 +11,13 @@ from jax.flatten_util import ravel_pytree
 
 from evoac.algorithms.a2c import A2C, A2CConfig
 from evoac.algorithms.algorithm import Algorithm, Learner
-from evoac.algorithms.hybrids import (
-    Composition,
-    EA2CConfig,
-    EvolutionaryA2C,
-    EvolutionaryHybrid,
-    VanillaEA2C,
-    VanillaHybrid,
-    project,
-)
-from evoac.algorithms.registry import build_config, default_budget, get_entry
+from evoac.algorithms.hybrids import Composition, EvolutionaryHybrid, VanillaHybrid, project
+from evoac.algorithms.registry import EA2CConfig, build_config, default_budget, get_entry
 from evoac.errors import EvoacError
 from evoac.runner import RunConfig, train
+
+VanillaEA2C = Composition(VanillaHybrid, A2C)
+EvolutionaryA2C = Composition(EvolutionaryHybrid, A2C)
 
 
 def assert_trees_equal(a, b):
@@ -122,7 +117,7 @@ def test_ea2c_a2c_episodes_must_fill_whole_updates(cartpole):
 # ---- evolutionary A2C: selection and spawning ---------------------------------------------------
 
 
-def make_ea2c(cartpole, **overrides) -> EvolutionaryA2C:
+def make_ea2c(cartpole, **overrides) -> EvolutionaryHybrid:
     env, env_params, spec = cartpole
     config = EA2CConfig(population_size=4, a2c_episodes=1, **overrides)
     return EvolutionaryA2C(config, env, env_params, spec.horizon)
@@ -135,7 +130,7 @@ def ea2c_paper(cartpole):
     return algo, jax.jit(algo.init)(jax.random.PRNGKey(0)), jax.jit(algo.next_generation)
 
 
-def population(algo: EvolutionaryA2C, state):
+def population(algo: EvolutionaryHybrid, state):
     """The learners `state`'s next generation trains."""
     return jax.jit(algo.population)(state)
 

@@ -34,7 +34,8 @@ import numpy as np
 import optax
 from flax import struct
 
-from evoac import distributions, exploration, networks
+from evoac import exploration, networks
+from evoac.algorithms.actor_critic import ActorCriticLearner
 from evoac.algorithms.algorithm import (
     EXPLORE_FINAL_OBS,
     LOSSES,
@@ -42,11 +43,12 @@ from evoac.algorithms.algorithm import (
     TRAIN_RETURN_MAX,
     TRAIN_RETURN_MEAN,
     TRAIN_STEPS,
+    episode_step_range,
 )
 from evoac.algorithms.ppo import PPO, PPOConfig, RunLengthSchedules
 from evoac.config import FieldError, option
 from evoac.distributions import ActionSettings
-from evoac.envs import Trajectory, env_dims, rollout
+from evoac.envs import Trajectory, rollout
 from evoac.exploration import ObsNormSettings, RewardNormSettings
 from evoac.networks import InitSettings
 
@@ -198,7 +200,7 @@ def discounted_returns(
     return rewards @ jnp.asarray(discounts.T, dtype=rewards.dtype)
 
 
-class A2C:
+class A2C(ActorCriticLearner):
     """A2C learner (an `algorithm.Learner`): static settings here, all changing data in
     `A2CState`; `step` is one update. `A2C(config, ...)` with `mode="nstep"` builds an
     `NStepA2C`, so that `a2c` and the hybrids over it take either mode."""
@@ -216,47 +218,29 @@ class A2C:
         return (self.config,)  # what `__new__` dispatches on, for copy and pickle
 
     def __init__(self, config: A2CConfig, env: Any, env_params: Any, horizon: int):
-        self.config = config
-        self.env, self.env_params, self.horizon = env, env_params, horizon
-        self.obs_dim, self.num_actions = env_dims(env, env_params)
-        self.distribution = distributions.for_env(env, env_params, config)
-        self.actor, self.critic = networks.actor_and_critic(config, self.distribution)
-        # The update's forward passes (a gradient through flax's `apply` is slower).
-        self.actor_scores = self.distribution.log_prob_and_entropy_fn(self.actor)
-        self.critic_batch = networks.batch_apply(self.critic)
+        super().__init__(config, env, env_params, horizon)
         self.actor_opt = self._optimizer(config.actor_lr)
         self.critic_opt = self._optimizer(config.critic_lr)
         self.episodes_per_update = config.episodes_per_update
         self.episodes_per_iteration = config.episodes_per_update
         self.parallel_episodes = config.episodes_per_update  # side by side in a rollout
         self.episode_sources = ("a2c_episode",)
+        self.step_range = episode_step_range(config.episodes_per_update, horizon)
+        self.steps_per_iteration = 0  # the episodes' lengths
 
     def _optimizer(self, lr: float) -> optax.GradientTransformation:
         base = rmsprop(lr, self.config) if self.config.optimizer == "rmsprop" else optax.adam(lr)
-        if self.config.max_grad_norm > 0:
-            return optax.chain(optax.clip_by_global_norm(self.config.max_grad_norm), base)
-        return base
+        return self.clipped(base)
 
-    def init(self, key: jax.Array) -> A2CState:
-        actor_key, critic_key = jax.random.split(key)
-        actor_params = networks.init_params(self.actor, actor_key, self.obs_dim)
-        return self.init_from_actor(actor_params, critic_key)
-
-    def init_from_actor(self, actor_params: Any, critic_key: jax.Array) -> A2CState:
+    def init_from_actor(self, actor_params: Any, key: jax.Array) -> A2CState:
         """A fresh critic and optimisers around given actor parameters (used by the hybrids)."""
-        critic_params = networks.init_params(self.critic, critic_key, self.obs_dim)
+        critic_params = networks.init_params(self.critic, key, self.obs_dim)
         return A2CState(
             actor_params=actor_params,
             critic_params=critic_params,
             actor_opt_state=self.actor_opt.init(actor_params),
             critic_opt_state=self.critic_opt.init(critic_params),
         )
-
-    def policy_params(self, state: A2CState) -> Any:
-        return state.actor_params
-
-    def actor_params(self, state: A2CState) -> Any:
-        return state.actor_params
 
     def with_actor(
         self, state: A2CState, actor_params: Any, reset_optimizer: bool = False
@@ -340,20 +324,11 @@ class A2C:
         }
         return new_state, metrics
 
-    def with_obs_stats(self, state: A2CState, stats: Any) -> A2CState:
-        """`state` with the observation statistics of actor and critic (shared) replaced."""
-        return state.replace(
-            actor_params=exploration.set_obs_stats(state.actor_params, stats),
-            critic_params=exploration.set_obs_stats(state.critic_params, stats),
-        )
-
     def step(self, state: A2CState, key: jax.Array) -> tuple[A2CState, dict]:
         batch = self.sample_episodes(state.actor_params, key, self.config.episodes_per_update)
         stats = exploration.get_obs_stats(state.actor_params)
         state, metrics = self.update(state, batch)
-        if self.config.obs_norm:  # the update used the statistics the batch was sampled with
-            moments = exploration.batch_moments(batch.obs, batch.valid)
-            state = self.with_obs_stats(state, exploration.update_obs_stats(stats, moments))
+        state = self.fold_obs(state, stats, batch.obs, batch.valid)
         returns = batch.episode_return
         metrics |= {
             TRAIN_RETURN_MEAN: returns.mean(),

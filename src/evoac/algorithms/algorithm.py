@@ -59,11 +59,10 @@ class Algorithm(Protocol):
     `source_return_max(s)` for each of `episode_sources` when there are several.
 
     What an iteration spends is what `TRAIN_EPISODES` and `TRAIN_STEPS` say: steps vary with
-    the episodes' lengths, and nothing here promises that episodes do not. An algorithm whose
-    iterations spend a constant number of env steps (PPO: `num_envs x num_steps`, however many
-    episodes end in them) may say so with an int `steps_per_iteration`, one that knows tighter
-    bounds than `step_bounds`'s default with `step_range = (fewest, most)` (a hybrid over PPO);
-    the runner plans step budgets (`RunConfig.max_steps`) with `step_bounds`.
+    the episodes' lengths, and nothing here promises that episodes do not. `step_range` bounds
+    them and the runner plans step budgets (`RunConfig.max_steps`) with it; an algorithm whose
+    iterations spend a constant number (PPO: `num_envs x num_steps`, however many episodes end
+    in them) says so in `steps_per_iteration`.
     """
 
     config: Any
@@ -81,6 +80,12 @@ class Algorithm(Protocol):
     episode_sources: tuple[str, ...]
     """The kinds of training episode an iteration runs, e.g. `("es_candidate",
     "a2c_episode")`: the names of the `source_return_max` metrics."""
+    step_range: tuple[int, int]
+    """The fewest and the most env steps one iteration can spend (`episode_step_range` where
+    every one of `episodes_per_iteration` episodes takes 1 to `horizon` steps)."""
+    steps_per_iteration: int
+    """The env steps every iteration spends where that is a constant (then `step_range` is
+    that twice), else 0."""
 
     def init(self, key: jax.Array) -> Any:
         """The initial state of one seed."""
@@ -95,20 +100,8 @@ class Algorithm(Protocol):
         ...
 
 
-def step_bounds(algorithm: Any, horizon: int) -> tuple[int, int]:
-    """The fewest and the most env steps one iteration of `algorithm` can spend.
-
-    Its `step_range` where it has one; `(steps_per_iteration,) * 2` where its iterations spend
-    a constant number; otherwise every one of its `episodes_per_iteration` episodes takes 1 to
-    `horizon` steps.
-    """
-    if getattr(algorithm, "step_range", None):
-        fewest, most = algorithm.step_range
-        return int(fewest), int(most)
-    constant = int(getattr(algorithm, "steps_per_iteration", 0) or 0)
-    if constant > 0:
-        return constant, constant
-    episodes = algorithm.episodes_per_iteration
+def episode_step_range(episodes: int, horizon: int) -> tuple[int, int]:
+    """`step_range` of an iteration of `episodes` episodes that each take 1 to `horizon` steps."""
     return episodes, episodes * horizon
 
 

@@ -23,6 +23,7 @@ from evoac.algorithms.algorithm import (
     TRAIN_RETURN_MEAN,
     TRAIN_STEPS,
     Strategy,
+    episode_step_range,
 )
 from evoac.algorithms.strategies import FITNESS_SHAPINGS, PopulationSettings, population_strategy
 from evoac.config import option
@@ -139,6 +140,8 @@ class ES:
         self.strategy = strategy
         self.episodes_per_iteration = config.population_size
         self.episode_sources = ("es_candidate",)
+        self.step_range = episode_step_range(config.population_size, horizon)
+        self.steps_per_iteration = 0  # the candidates' episodes' lengths
         # Candidates' episodes run on a few lanes per seed that take turns, except where an
         # exploration option needs their observations: then one lane each, side by side.
         self.lanes = config.population_size

@@ -1,10 +1,10 @@
 """Hybrids of an ES strategy and a gradient learner (paper section 3).
 
 Both are compositions of an `algorithm.Strategy` and any `algorithm.Learner`: they
-call their methods and re-implement nothing of either. The registry builds them with
-`Composition(hybrid, learner class)`; `vanilla-ea2c` and `ea2c` are the two over the A2C
-learner (`VanillaEA2C`, `EvolutionaryA2C`), `vanilla-eppo` and `eppo` the two over PPO, each a
-config class that joins the two settings.
+call their methods, re-implement nothing of either and name no learner. The registry builds
+them with `Composition(hybrid, learner class)` and a config class that joins the hybrid's
+settings (`VanillaSettings`, `EvolutionarySettings`) and the learner's: `vanilla-ea2c` and
+`ea2c` are the two over A2C, `vanilla-eppo` and `eppo` the two over PPO.
 
 `VanillaHybrid` (3.1, Fig. 8) alternates, every iteration, one ES generation around the current
 actor and one learner update from the ES result; the next generation spawns from the updated
@@ -27,7 +27,6 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from evoac import exploration, networks
-from evoac.algorithms.a2c import A2C, A2CConfig
 from evoac.algorithms.algorithm import (
     EXPLORE_FINAL_OBS,
     EXPLORE_NOVELTY_MEAN,
@@ -39,10 +38,8 @@ from evoac.algorithms.algorithm import (
     Learner,
     Strategy,
     source_return_max,
-    step_bounds,
 )
 from evoac.algorithms.es import ES, ESConfig, ESSettings, selection_option
-from evoac.algorithms.ppo import PPOConfig
 from evoac.algorithms.strategies import PopulationSettings, population_strategy
 from evoac.config import FieldError, option
 from evoac.envs import episode_returns
@@ -137,31 +134,14 @@ class VanillaSettings(ESSettings):
     learner's settings hold a field of the ES's name (PPO's `learning_rate`)."""
 
 
-@dataclass(frozen=True)
-class VanillaEA2CConfig(VanillaSettings, A2CConfig):
-    """The A2C settings, the ES settings, and how the two are chained."""
-
-
-def _learners_field(config_cls: type, name: str) -> Any:
+def learners_field(config_cls: type, name: str) -> Any:
     """A copy of the field `name` of a learner's config, for a hybrid's config whose other
     base declares a field of that name too (the learner's default wins)."""
     learned = config_cls.__dataclass_fields__[name]
     return dataclasses.field(default=learned.default, metadata=learned.metadata)
 
 
-@dataclass(frozen=True)
-class VanillaEPPOConfig(VanillaSettings, PPOConfig):
-    """The PPO settings (actor and critic CleanRL's), the ES settings, and how the two are
-    chained; the ES's step size is `es_learning_rate`, PPO's Adam's `learning_rate`."""
-
-    es_fields: ClassVar[dict[str, str]] = {"learning_rate": "es_learning_rate"}
-    actor_hidden: tuple[int, ...] = _learners_field(PPOConfig, "actor_hidden")
-    activation: str = _learners_field(PPOConfig, "activation")
-    learning_rate: float = _learners_field(PPOConfig, "learning_rate")
-    es_learning_rate: float = _learners_field(ESConfig, "learning_rate")
-
-
-class VanillaEA2CState(struct.PyTreeNode):
+class VanillaHybridState(struct.PyTreeNode):
     learner: Any
     strategy_state: Any
     archive: Any = None  # novelty archive of the ES part (novelty_weight > 0)
@@ -208,18 +188,19 @@ class VanillaHybrid(Hybrid):
         )
         self.parallel_episodes = max(self.es.parallel_episodes, learner.parallel_episodes)
         self.episode_sources = (*self.es.episode_sources, *learner.episode_sources)
-        es_steps, learner_steps = (step_bounds(a, self.horizon) for a in (self.es, learner))
+        es_steps, learner_steps = self.es.step_range, learner.step_range
         self.step_range = (es_steps[0] + learner_steps[0], es_steps[1] + learner_steps[1])
+        self.steps_per_iteration = 0  # the candidates' episodes' lengths
 
-    def init(self, key: jax.Array) -> VanillaEA2CState:
+    def init(self, key: jax.Array) -> VanillaHybridState:
         learner_key, strategy_key = jax.random.split(key)
         learner = self.learner.init(learner_key)
         flat, _ = ravel_pytree(exploration.trainable(self.learner.actor_params(learner)))
-        return VanillaEA2CState(
+        return VanillaHybridState(
             learner, self.strategy.init(strategy_key, flat), self.es.novelty.init(self.es.obs_dim)
         )
 
-    def policy_params(self, state: VanillaEA2CState) -> Any:
+    def policy_params(self, state: VanillaHybridState) -> Any:
         return self.learner.policy_params(state.learner)
 
     def jump(self, learner: Any, actor_params: Any) -> Any:
@@ -227,7 +208,7 @@ class VanillaHybrid(Hybrid):
         reset = self.config.adam_on_jump == "reset"
         return self.learner.with_actor(learner, actor_params, reset_optimizer=reset)
 
-    def step(self, state: VanillaEA2CState, key: jax.Array) -> tuple[VanillaEA2CState, dict]:
+    def step(self, state: VanillaHybridState, key: jax.Array) -> tuple[VanillaHybridState, dict]:
         ask_key, eval_key, tell_key, learner_key = jax.random.split(key, 4)
         actor_params = self.learner.actor_params(state.learner)
         flat, _ = ravel_pytree(exploration.trainable(actor_params))
@@ -258,23 +239,7 @@ class VanillaHybrid(Hybrid):
             **_source_maxima(self.learner, learned),
             **explore_metrics,
         }
-        return VanillaEA2CState(learner, strategy_state, archive), metrics
-
-
-class _OverA2C:
-    """A hybrid over the A2C learner, built from the hybrid's config alone."""
-
-    def __init__(self, config: Any, env: Any, env_params: Any, horizon: int):
-        learner = A2C(project(config, A2CConfig), env, env_params, horizon)
-        super().__init__(config, env, env_params, horizon, learner=learner)
-
-    @property
-    def a2c(self) -> A2C:
-        return self.learner
-
-
-class VanillaEA2C(_OverA2C, VanillaHybrid):
-    """Vanilla E-A2C: `VanillaHybrid` over the A2C learner (what `vanilla-ea2c` builds)."""
+        return VanillaHybridState(learner, strategy_state, archive), metrics
 
 
 # ---- Evolutionary hybrids --------------------------------------------------------------------
@@ -318,32 +283,7 @@ class EvolutionarySettings(PopulationSettings, NoveltySettings):
         return self.member_episodes // episodes_per_update
 
 
-@dataclass(frozen=True)
-class EA2CConfig(EvolutionarySettings, A2CConfig):
-    """The A2C settings of every member, and the population around them."""
-
-    member_episodes_field: ClassVar[str] = "a2c_episodes"
-    a2c_episodes: int = option(
-        5, "A2C training episodes of every member per generation (paper: 5)", low=1
-    )
-
-
-@dataclass(frozen=True)
-class EPPOConfig(EvolutionarySettings, PPOConfig):
-    """The PPO settings of every member, and the population around them; a member trains for
-    whole PPO iterations (rollouts), `ppo_updates` of them a generation."""
-
-    ppo_updates: int = option(
-        1, "PPO iterations (rollout + update epochs) of every member per generation", low=1
-    )
-
-    updates_per_iteration = property(lambda self: self.ppo_updates)  # for `for_run`
-
-    def member_updates(self, episodes_per_update: int) -> int:
-        return self.ppo_updates
-
-
-class EA2CState(struct.PyTreeNode):
+class EvolutionaryHybridState(struct.PyTreeNode):
     spawn_key: jax.Array  # with `parent` and `strategy_state`: the next population (`population`)
     parent: Any  # the last selected member (a learner state): the current policy and its critic
     parent_fitness: jax.Array
@@ -412,23 +352,25 @@ class EvolutionaryHybrid(Hybrid):
         self.episodes_per_iteration = size * (
             updates * learner.episodes_per_update + self.selection_episodes
         )
-        fewest, most = step_bounds(learner, self.horizon)
+        fewest, most = learner.step_range
         selection_steps = size * self.selection_episodes
         self.step_range = (
             size * updates * fewest + selection_steps,
             size * updates * most + selection_steps * self.horizon,
         )
+        constant = not self.selection_episodes and learner.steps_per_iteration
+        self.steps_per_iteration = size * updates * learner.steps_per_iteration if constant else 0
         # Every member's training episodes run side by side.
         self.parallel_episodes = config.population_size * learner.parallel_episodes
         self.episode_sources = ("member_training",) + (
             ("selection_episode",) if self.selection_episodes else ()
         )
 
-    def init(self, key: jax.Array) -> EA2CState:
+    def init(self, key: jax.Array) -> EvolutionaryHybridState:
         parent_key, strategy_key, spawn_key = jax.random.split(key, 3)
         parent = self.learner.init(parent_key)
         strategy_state = self.strategy.init(strategy_key, self._flat_actor(parent))
-        return EA2CState(
+        return EvolutionaryHybridState(
             spawn_key=spawn_key,
             parent=parent,
             parent_fitness=jnp.float32(-jnp.inf),
@@ -436,14 +378,14 @@ class EvolutionaryHybrid(Hybrid):
             archive=self.novelty.init(self.learner.obs_dim),
         )
 
-    def policy_params(self, state: EA2CState) -> Any:
+    def policy_params(self, state: EvolutionaryHybridState) -> Any:
         return self.learner.policy_params(state.parent)
 
     def _flat_actor(self, member: Any) -> jax.Array:
         """The trainable actor parameters of a learner state, flattened: what ES searches."""
         return ravel_pytree(exploration.trainable(self.learner.actor_params(member)))[0]
 
-    def population(self, state: EA2CState) -> Any:
+    def population(self, state: EvolutionaryHybridState) -> Any:
         """The learners the next generation trains, leading axis [population]."""
         return self.spawn(state.parent, state.strategy_state, state.spawn_key)
 
@@ -552,12 +494,12 @@ class EvolutionaryHybrid(Hybrid):
 
     def next_generation(
         self,
-        state: EA2CState,
+        state: EvolutionaryHybridState,
         trained: Any,
         fitness: jax.Array,
         key: jax.Array,
         descriptors: jax.Array | None = None,
-    ) -> EA2CState:
+    ) -> EvolutionaryHybridState:
         """Select the fittest trained member as the parent, tell the strategy, spawn.
 
         With novelty (and `descriptors`), selection and strategy use the mixed fitness.
@@ -570,7 +512,7 @@ class EvolutionaryHybrid(Hybrid):
         parent = jax.tree.map(lambda x: x[best], trained)
         flat_actors = jax.vmap(self._flat_actor)(trained)
         strategy_state = self.strategy.tell(tell_key, state.strategy_state, flat_actors, score)
-        return EA2CState(
+        return EvolutionaryHybridState(
             spawn_key=spawn_key,
             parent=parent,
             parent_fitness=fitness[best],
@@ -578,7 +520,9 @@ class EvolutionaryHybrid(Hybrid):
             archive=archive,
         )
 
-    def step(self, state: EA2CState, key: jax.Array) -> tuple[EA2CState, dict]:
+    def step(
+        self, state: EvolutionaryHybridState, key: jax.Array
+    ) -> tuple[EvolutionaryHybridState, dict]:
         train_key, next_key = jax.random.split(key)
         trained, fitness, descriptors, metrics = self.train_population(
             self.population(state), train_key
@@ -594,7 +538,3 @@ class EvolutionaryHybrid(Hybrid):
             f"{self.name}/fitness_mean": (fitness / fitness.shape[0]).sum(),
         }
         return state, metrics
-
-
-class EvolutionaryA2C(_OverA2C, EvolutionaryHybrid):
-    """E-A2C: `EvolutionaryHybrid` over the A2C learner (what `ea2c` builds)."""

@@ -44,7 +44,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from evoac import distributions, exploration, networks
+from evoac import exploration, networks
+from evoac.algorithms.actor_critic import ActorCriticLearner
 from evoac.algorithms.algorithm import (
     EXPLORE_FINAL_OBS,
     LOSSES,
@@ -55,7 +56,6 @@ from evoac.algorithms.algorithm import (
 )
 from evoac.config import FieldError, option
 from evoac.distributions import ActionSettings
-from evoac.envs import env_dims
 from evoac.exploration import ObsNormSettings, RewardNormSettings
 from evoac.networks import InitSettings
 
@@ -197,7 +197,7 @@ def clipped_surrogate(
     return jnp.maximum(-advantages * ratio, -advantages * clipped).mean()
 
 
-class PPO:
+class PPO(ActorCriticLearner):
     """PPO learner (an `algorithm.Learner`): static settings here, all changing data in
     `PPOState`; `step` is one rollout and its update epochs."""
 
@@ -218,16 +218,11 @@ class PPO:
                 f"does not divide the rollout's {batch} steps, {{num_envs}} x {{num_steps}}; "
                 f"use a divisor of {batch}",
             )  # fmt: skip
-        self.config = config
-        self.env, self.env_params, self.horizon = env, env_params, horizon
-        self.obs_dim, _ = env_dims(env, env_params)
-        self.distribution = distributions.for_env(env, env_params, config)
-        self.actor, self.critic = networks.actor_and_critic(config, self.distribution)
-        self.actor_scores = self.distribution.log_prob_and_entropy_fn(self.actor)
-        self.critic_batch = networks.batch_apply(self.critic)
+        super().__init__(config, env, env_params, horizon)
         self.minibatch_size = batch // config.num_minibatches
         self.optimizer = self._optimizer()
         self.steps_per_iteration = batch
+        self.step_range = (batch, batch)
         self.episodes_per_iteration = max(1, batch // horizon)
         self.episodes_per_update = self.episodes_per_iteration
         self.parallel_episodes = config.num_envs
@@ -240,21 +235,13 @@ class PPO:
         def rate(count):  # CleanRL's: lr * (1 - iteration / anneal_iterations), per iteration
             return cfg.learning_rate * remaining(cfg, count // updates_per_iteration)
 
-        base = self._base_optimizer(rate if cfg.anneal_lr else cfg.learning_rate)
-        if cfg.max_grad_norm > 0:
-            return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), base)
-        return base
+        return self.clipped(self._base_optimizer(rate if cfg.anneal_lr else cfg.learning_rate))
 
     def _base_optimizer(self, rate: Any) -> optax.GradientTransformation:
         """The optimiser under the gradient clip: Adam with eps 1e-5 (CleanRL's and SB3's)."""
         return optax.adam(rate, eps=1e-5)
 
     # ---- the Learner members ----------------------------------------------------------------
-
-    def init(self, key: jax.Array) -> PPOState:
-        actor_key, critic_key = jax.random.split(key)
-        actor_params = networks.init_params(self.actor, actor_key, self.obs_dim)
-        return self.init_from_actor(actor_params, critic_key)
 
     def init_from_actor(self, actor_params: Any, key: jax.Array) -> PPOState:
         """A fresh critic, optimiser and set of running environments around an actor."""
@@ -277,12 +264,6 @@ class PPO:
             iteration=jnp.int32(0),
         )
 
-    def policy_params(self, state: PPOState) -> Any:
-        return state.actor_params
-
-    def actor_params(self, state: PPOState) -> Any:
-        return state.actor_params
-
     def with_actor(
         self, state: PPOState, actor_params: Any, reset_optimizer: bool = False
     ) -> PPOState:
@@ -299,13 +280,6 @@ class PPO:
 
         return state.replace(
             opt_state=jax.tree_util.tree_map_with_path(pick, fresh, state.opt_state)
-        )
-
-    def with_obs_stats(self, state: PPOState, stats: Any) -> PPOState:
-        """`state` with the observation statistics of actor and critic (shared) replaced."""
-        return state.replace(
-            actor_params=exploration.set_obs_stats(state.actor_params, stats),
-            critic_params=exploration.set_obs_stats(state.critic_params, stats),
         )
 
     @staticmethod
@@ -507,8 +481,6 @@ class PPO:
         if self.config.norm_reward:
             state, update_batch = self.normalize_rewards(state, batch)
         state, metrics = self.update(state, update_batch, update_key)
-        if self.config.obs_norm:  # the update used the statistics the rollout was sampled with
-            moments = exploration.batch_moments(batch.obs, jnp.ones(batch.obs.shape[:-1], bool))
-            state = self.with_obs_stats(state, exploration.update_obs_stats(stats, moments))
+        state = self.fold_obs(state, stats, batch.obs, jnp.ones(batch.obs.shape[:-1], bool))
         state, accounting = self.episode_metrics(state, batch)
         return state, metrics | accounting

@@ -10,24 +10,70 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from evoac.algorithms import presets
 from evoac.algorithms.a2c import A2C, A2CConfig
 from evoac.algorithms.es import ES, ESConfig
 from evoac.algorithms.hybrids import (
     Composition,
-    EA2CConfig,
-    EPPOConfig,
     EvolutionaryHybrid,
-    VanillaEA2CConfig,
-    VanillaEPPOConfig,
+    EvolutionarySettings,
     VanillaHybrid,
+    VanillaSettings,
+    learners_field,
 )
 from evoac.algorithms.ppo import PPO, PPOConfig
 from evoac.algorithms.presets import PresetBook, PresetEntry
-from evoac.config import apply_overrides, validate
+from evoac.config import apply_overrides, option, validate
 from evoac.errors import EvoacError
+
+# ---- the hybrids' configs: a hybrid's settings joined with its learner's ---------------------
+
+
+@dataclass(frozen=True)
+class VanillaEA2CConfig(VanillaSettings, A2CConfig):
+    """The A2C settings, the ES settings, and how the two are chained."""
+
+
+@dataclass(frozen=True)
+class VanillaEPPOConfig(VanillaSettings, PPOConfig):
+    """The PPO settings (actor and critic CleanRL's), the ES settings, and how the two are
+    chained; the ES's step size is `es_learning_rate`, PPO's Adam's `learning_rate`."""
+
+    es_fields: ClassVar[dict[str, str]] = {"learning_rate": "es_learning_rate"}
+    actor_hidden: tuple[int, ...] = learners_field(PPOConfig, "actor_hidden")
+    activation: str = learners_field(PPOConfig, "activation")
+    learning_rate: float = learners_field(PPOConfig, "learning_rate")
+    es_learning_rate: float = learners_field(ESConfig, "learning_rate")
+
+
+@dataclass(frozen=True)
+class EA2CConfig(EvolutionarySettings, A2CConfig):
+    """The A2C settings of every member, and the population around them."""
+
+    member_episodes_field: ClassVar[str] = "a2c_episodes"
+    a2c_episodes: int = option(
+        5, "A2C training episodes of every member per generation (paper: 5)", low=1
+    )
+
+
+@dataclass(frozen=True)
+class EPPOConfig(EvolutionarySettings, PPOConfig):
+    """The PPO settings of every member, and the population around them; a member trains for
+    whole PPO iterations (rollouts), `ppo_updates` of them a generation."""
+
+    ppo_updates: int = option(
+        1, "PPO iterations (rollout + update epochs) of every member per generation", low=1
+    )
+
+    updates_per_iteration = property(lambda self: self.ppo_updates)  # for `for_run`
+
+    def member_updates(self, episodes_per_update: int) -> int:
+        return self.ppo_updates
+
+
+# ---- the registry ----------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)

@@ -254,8 +254,9 @@ def train(
         field_name = getattr(config, "num_envs_field", None)
         if field_name is None:
             raise EvoacError(
-                f"--num-envs applies to algorithms that step envs side by side (a2c, ppo, the "
-                f"E-PPOs); {algo}'s episodes side by side follow from its population"
+                f"--num-envs applies to the algorithms that step envs side by side "
+                f"({', '.join(_num_envs_algorithms())}); {algo}'s episodes side by side follow "
+                "from its population"
             )
         if num_envs < 1:
             raise EvoacError(f"--num-envs={num_envs} is out of range; expected >= 1")
@@ -377,6 +378,15 @@ def _strategy_algorithms() -> list[str]:
         name
         for name, entry in ALGORITHMS.items()
         if "strategy" in {field.name for field in dataclasses.fields(entry.config_cls)}
+    ]
+
+
+def _num_envs_algorithms() -> list[str]:
+    """The algorithms whose config names the field `--num-envs` sets (`num_envs_field`)."""
+    from evoac.algorithms.registry import ALGORITHMS
+
+    return [
+        name for name, entry in ALGORITHMS.items() if hasattr(entry.config_cls, "num_envs_field")
     ]
 
 

@@ -25,8 +25,8 @@ def reproduce(
         ),
     ] = None,
     algos: Annotated[
-        str, typer.Option(help="comma-separated algorithms")
-    ] = "a2c,es,es-best,vanilla-ea2c,ea2c",
+        str | None, typer.Option(help="comma-separated algorithms [the paper's five systems]")
+    ] = None,
     max_episodes: Annotated[
         int | None,
         typer.Option(
@@ -78,7 +78,7 @@ def reproduce(
         return
     if envs is not None:
         raise EvoacError("--envs goes with --suite; without one, use --env")
-    names = [a.strip() for a in algos.split(",") if a.strip()]
+    names = None if algos is None else [a.strip() for a in algos.split(",") if a.strip()]
     chosen = [v.strip() for v in variants.split(",") if v.strip()]
     paths = run_reproduce(
         env, seeds or 100, out, preset, names, max_episodes, early_stop=early_stop,

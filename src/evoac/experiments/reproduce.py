@@ -385,7 +385,7 @@ def reproduce(
     num_seeds: int = 100,
     out: str | Path = "runs/reproduce",
     preset: str | None = None,
-    algorithms: Sequence[str] = PAPER_ALGORITHMS,
+    algorithms: Sequence[str] | None = None,
     max_episodes: int | None = None,
     early_stop: bool = True,
     progress: bool = True,
@@ -393,7 +393,8 @@ def reproduce(
     variants: Sequence[str] = VARIANTS,
     max_steps: int | None = None,
 ) -> dict[str, Path]:
-    """Train every algorithm with `preset` on `env_id`, then `report` into `out`.
+    """Train every algorithm (default `PAPER_ALGORITHMS`) with `preset` on `env_id`, then
+    `report` into `out`.
 
     `preset` may list several, comma-separated (default: `DEFAULT_PRESETS` of the env, else
     `paper`); each algorithm runs each listed preset it has. An algorithm with none of the
@@ -429,6 +430,7 @@ def reproduce(
     budget = max_episodes or DEFAULT_BUDGETS.get(env_id, DEFAULT_BUDGET)
     preset = preset or DEFAULT_PRESETS.get(env_id, "paper")
     wanted = [name.strip() for name in preset.split(",") if name.strip()]
+    algorithms = PAPER_ALGORITHMS if algorithms is None else algorithms
     entries = [get_entry(a) for a in algorithms]
     known = sorted({name for entry in entries for name in entry.presets})
     for name in wanted or [preset]:

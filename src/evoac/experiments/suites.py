@@ -47,7 +47,7 @@ class SuiteEnv:
     presets: Mapping[str, str] = field(default_factory=dict)
     eval_steps: int = 25_000
     """The policy is evaluated (100 greedy episodes) about every this many env steps: after
-    the whole iterations that spend at least it (`step_bounds`' fewest steps)."""
+    the whole iterations that spend at least it (`step_range`'s fewest steps)."""
     baselines: tuple[tuple[str, str], ...] = ()
     """(algorithm, preset) runs beside the suite's, at the same seeds and step budget: the
     plain learner with the field's settings, where they exist for the env."""
@@ -117,12 +117,10 @@ def selected_envs(suite: Suite, envs: Sequence[str] | str | None) -> list[SuiteE
     return chosen
 
 
-def eval_every(algo: Any, horizon: int, eval_steps: int) -> int:
+def eval_every(algo: Any, eval_steps: int) -> int:
     """`RunConfig.eval_every` (episodes) that evaluates `algo` after the whole iterations that
     spend at least `eval_steps` env steps."""
-    from evoac.algorithms.algorithm import step_bounds
-
-    iterations = max(1, -(-eval_steps // step_bounds(algo, horizon)[0]))
+    iterations = max(1, -(-eval_steps // algo.step_range[0]))
     return iterations * algo.episodes_per_iteration
 
 
@@ -148,7 +146,7 @@ def suite_jobs(
             num_seeds=num_seeds or env.num_seeds,
             max_episodes=0,
             max_steps=steps,
-            eval_every=eval_every(algo, spec.horizon, min(env.eval_steps, steps)),
+            eval_every=eval_every(algo, min(env.eval_steps, steps)),
         )
         jobs.append((run, config, out / "runs" / f"{name}-{preset}"))
     return jobs

@@ -23,7 +23,7 @@ diverges; the run ends when no seed is still training.
 Modules, one job each (the names below are re-exported here):
 
     plan      `RunConfig`; the `Plan` of a run: budgets in iterations and blocks (episode and
-              step budgets, `step_bounds`), devices
+              step budgets, from each algorithm's `step_range`), devices
               (`split_devices`), seed groups (`seed_group_size`)
     program   `SeedCarry` and the `Program`: iteration, block, evaluation, chunk (pure, traced)
     compile   `Trainer` (a `Program` built for a run, compiled once per process), the compile
@@ -56,7 +56,6 @@ from evoac.runner.plan import (
     check_seeds,
     seed_group_size,
     split_devices,
-    step_bounds,
 )
 from evoac.runner.program import Program, SeedCarry
 from evoac.runner.progress import RunProgress, make_progress
@@ -134,7 +133,6 @@ __all__ = [
     "seed_group_size",
     "settings_of_record",
     "split_devices",
-    "step_bounds",
     "to_host",
     "train",
     "train_batched",

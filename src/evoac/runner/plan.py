@@ -16,7 +16,6 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from evoac.algorithms.algorithm import step_bounds
 from evoac.config import FieldError, option
 from evoac.envs import EnvSpec
 
@@ -248,13 +247,13 @@ class Plan:
 
         The compiled program needs a static number of iterations: the episode budget's
         (`max_episodes // episodes_per_iteration`), or, with a step budget, at most the
-        iterations its fewest possible steps per iteration (`step_bounds`) take to reach it,
+        iterations its fewest possible steps per iteration (`step_range`) take to reach it,
         whichever is smaller. Blocks past a seed's end are skipped, so a loose bound costs
         little. With a step budget, `chunk_blocks` 0 plans about 20 chunks between the fewest
         and the most blocks the budget can take (their geometric mean).
         """
         per_iteration = algorithm.episodes_per_iteration
-        fewest_steps, most_steps = step_bounds(algorithm, spec.horizon)
+        fewest_steps, most_steps = algorithm.step_range
         bounds = []
         if run.max_episodes:
             if run.max_episodes < per_iteration:
