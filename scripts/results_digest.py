@@ -8,8 +8,8 @@ devices, and its digest is the SHA-256 of its `curves.csv`: every seed's trainin
 episodes and steps, and evaluations, per iteration. The cells: the paper presets on
 CartPole-v0 (seeds 0-7, 300 episodes), ppo's cleanrl and eppo's cleanrl on CartPole-v1 (seeds
 0-3, 8,192 and 16,384 steps). `--check FILE` compares with a recorded digest file and exits 1
-on any difference; `--cells a,b` checks only those (`tests/test_digests.py` pins three). A
-change that moves results on purpose records a new file.
+on any difference; `--cells a,b` checks only those (`tests/experiments/test_digests.py` pins
+three). A change that moves results on purpose records a new file.
 """
 
 from __future__ import annotations

@@ -6,9 +6,9 @@ program's vmap over seeds is a vmap over lanes, and each lane builds its algorit
 trace from the config with its own values of the fields that differ (`Program.algorithm_for`),
 so `optax.adam(lr)` and `gamma * x` take traced values. A field is batchable where its config
 says so (`config.option(..., batchable=True)`): a number that changes no array shape and no
-Python control flow; `tests/test_batched.py` traces every algorithm with each of its batchable
-fields batched. The values are arguments of the compiled program, not constants, so another
-batch of the same shapes reuses it.
+Python control flow; `tests/runner/test_batched.py` traces every algorithm with each of its
+batchable fields batched. The values are arguments of the compiled program, not constants, so
+another batch of the same shapes reuses it.
 
 Each trial still gets an ordinary run directory (config.json, checkpoint, curves.csv,
 summary.json; identical in format to `driver.train`'s, and resumable alone by `evoac train

@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PINNED = ("a2c-paper-CartPole-v0", "ea2c-paper-CartPole-v0", "ppo-cleanrl-CartPole-v1")
 
 

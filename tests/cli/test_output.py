@@ -23,7 +23,7 @@ from evoac import cli
 from evoac.envs.specs import ENV_SPECS
 from evoac.interop import RENDER_EXTRA
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
 
 

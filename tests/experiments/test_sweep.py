@@ -187,7 +187,7 @@ def test_evoac_plot_redraws_a_sweep_directory(serial, tmp_path, capsys):
 
 
 def test_a_spec_file_of_studies_expands_to_each_algorithms_grid():
-    spec = sweep.read_spec(Path(__file__).parents[1] / "scripts" / "sweeps" / "presets.toml")
+    spec = sweep.read_spec(Path(__file__).parents[2] / "scripts" / "sweeps" / "presets.toml")
     trials = sweep.expand(check_spec(spec))
     counts = {algo: sum(t.algo == algo for t in trials) for algo in spec_algos(spec)}
     assert counts == {"a2c": 12, "es": 12, "es-best": 12, "vanilla-ea2c": 8, "ea2c": 12}
