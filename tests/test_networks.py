@@ -76,3 +76,21 @@ def test_param_template_has_the_shapes_of_init_params():
     assert jax.tree.structure(template) == jax.tree.structure(params)
     for t, p in zip(jax.tree.leaves(template), jax.tree.leaves(params), strict=True):
         assert t.shape == p.shape and t.dtype == p.dtype and not np.any(t)
+
+
+def test_torch_init_draws_weights_and_biases_as_torch_linear_does():
+    """`torch_init`: every layer's weights and biases U(-1/sqrt(fan_in), 1/sqrt(fan_in)), as
+    torch's nn.Linear (sb3-contrib's ARS starts there); flax's default has zero biases."""
+    hidden, obs_dim = (256,), 64
+    torch_like = networks.make_actor(hidden, 32, "relu", torch_init=True)
+    variables = networks.init_params(torch_like, jax.random.PRNGKey(0), obs_dim)["params"]
+    for name, fan_in in (("Dense_0", obs_dim), ("Dense_1", hidden[0])):
+        bound = 1.0 / np.sqrt(fan_in)
+        for part in ("kernel", "bias"):
+            x = np.asarray(variables[name][part])
+            assert np.abs(x).max() <= bound
+            assert np.std(x) == pytest.approx(bound / np.sqrt(3.0), rel=0.15)  # uniform's std
+    flax_default = networks.init_params(
+        networks.make_actor(hidden, 32, "relu"), jax.random.PRNGKey(0), obs_dim
+    )["params"]
+    assert not np.asarray(flax_default["Dense_0"]["bias"]).any()

@@ -45,6 +45,18 @@ def orthogonal(gain: float) -> Callable[..., jax.Array]:
     return init
 
 
+def torch_linear_init(fan_in: int) -> Any:
+    """torch's `nn.Linear` initialiser for a layer of `fan_in` inputs, for its weights and its
+    biases alike: `U(-1/sqrt(fan_in), 1/sqrt(fan_in))` (what an SB3 policy starts from where it
+    applies no orthogonal initialisation, as sb3-contrib's ARS)."""
+    bound = 1.0 / np.sqrt(fan_in)
+
+    def init(key: jax.Array, shape: tuple, dtype: Any = jnp.float32) -> jax.Array:
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
 @dataclass(frozen=True)
 class InitSettings:
     ortho_init: bool = option(
@@ -77,6 +89,9 @@ class MLP(nn.Module):
     """gSDE (with `log_std_init`): the output is `[means, latent, log_std]`, the last hidden
     layer's activations (no gradient: SB3's `learn_features=False`) and a `[latent * out_dim]`
     log-std matrix, flattened (`distributions.StateDependentGaussian`)."""
+    torch_init: bool = False
+    """Every layer's weights and biases as torch's `nn.Linear` draws them (`torch_linear_init`),
+    in place of flax's default initialisers (LeCun-normal weights, zero biases)."""
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -93,8 +108,8 @@ class MLP(nn.Module):
             hidden = {"kernel_init": orthogonal(ORTHO_GAINS["hidden"])}
             output = {"kernel_init": orthogonal(self.output_gain)}
         for size in self.hidden_sizes:
-            x = act(nn.Dense(size, **hidden)(x))
-        out = nn.Dense(self.out_dim, **output)(x)
+            x = act(nn.Dense(size, **(self._torch_inits(x) or hidden))(x))
+        out = nn.Dense(self.out_dim, **(self._torch_inits(x) or output))(x)
         if self.log_std_init is None:
             return out
         init = nn.initializers.constant(self.log_std_init)
@@ -104,6 +119,13 @@ class MLP(nn.Module):
             shape = out.shape[:-1] + log_std.shape
             return jnp.concatenate([out, latent, jnp.broadcast_to(log_std, shape)], -1)
         return with_log_std(out, self.param(LOG_STD, init, (self.out_dim,)))
+
+    def _torch_inits(self, x: jax.Array) -> dict:
+        """With `torch_init`, the initialisers of a layer whose input is `x`; else none."""
+        if not self.torch_init:
+            return {}
+        init = torch_linear_init(x.shape[-1])
+        return {"kernel_init": init, "bias_init": init}
 
 
 LOG_STD = "log_std"
@@ -124,13 +146,14 @@ def make_actor(
     log_std_init: float | None = None,
     output_gain: float | None = None,
     sde: bool = False,
+    torch_init: bool = False,
 ) -> MLP:
     """Policy network: the MLP outputs the parameters of the action distribution
     (`evoac.distributions`): a categorical's logits, one per action (`out_dim` of them), or a
     Gaussian's `out_dim` means and its log-std parameter (with `log_std_init`)."""
     return MLP(
         tuple(hidden_sizes), out_dim, activation, obs_norm, obs_norm_clip, log_std_init,
-        output_gain, sde,
+        output_gain, sde, torch_init,
     )  # fmt: skip
 
 

@@ -86,6 +86,10 @@ BAD_INPUTS = {
         ["--set rmsprop_alpha=0.9", "applies only to --set optimizer=rmsprop"],
     ),
     "rmsprop-on-ppo": (["ppo", "--set", "rmsprop_eps=0.1"], ["--set rmsprop_eps", "not a field"]),
+    "two-initialisations": (
+        ["ars", "--env", "Pendulum-v1", "--preset", "rlzoo", "--set", "zero_init=true"],
+        ["--set torch_init=True", "--set zero_init=true both set the actor's start"],
+    ),
     "rlzoo-elsewhere": (
         ["ppo", "--env", "brax/hopper", "--preset", "rlzoo"],
         ["--preset rlzoo of ppo has no settings for env 'brax/hopper'", "MountainCar-v0"],

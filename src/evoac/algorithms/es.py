@@ -26,7 +26,7 @@ from evoac.algorithms.algorithm import (
     episode_step_range,
 )
 from evoac.algorithms.strategies import FITNESS_SHAPINGS, PopulationSettings, population_strategy
-from evoac.config import option
+from evoac.config import FieldError, option
 from evoac.envs import env_dims, episode_returns, queued_episode_returns
 from evoac.exploration import EpisodeSummary, ExplorationSettings, NoveltySearch
 
@@ -74,6 +74,11 @@ def selection_option(help: str) -> Any:
 class ESConfig(ESSettings):
     selection: str = selection_option("paper strategy: weighted combination or best candidate")
     zero_init: bool = option(False, "the actor's parameters start at 0 (ARS's zero_policy)")
+    torch_init: bool = option(
+        False,
+        "the actor starts as torch's nn.Linear draws it, weights and biases U(+-1/sqrt(fan_in)) "
+        "(sb3-contrib's ARS without zero_policy); else flax's initialisers",
+    )
 
 
 class ESState(struct.PyTreeNode):
@@ -107,6 +112,11 @@ class ES:
     ):
         """`actor` (default: made from `config`) is the network whose parameters the strategy
         searches (a hybrid passes its learner's); `strategy` defaults to `config`'s."""
+        if config.zero_init and config.torch_init:
+            raise FieldError(
+                type(config), "torch_init", True,
+                "and {zero_init}=true both set the actor's start; choose one",
+            )  # fmt: skip
         self.config = config
         self.env, self.env_params, self.horizon = env, env_params, horizon
         self.obs_dim, self.num_actions = env_dims(env, env_params)
@@ -119,6 +129,7 @@ class ES:
                 config.activation,
                 *norm,
                 **self.distribution.actor_options,
+                torch_init=config.torch_init,
             )
         self.actor = actor
         self.novelty = NoveltySearch.from_settings(config)

@@ -176,10 +176,12 @@ class VanillaHybrid(Hybrid):
     def build(self, strategy: Strategy | None) -> None:
         config, learner = self.config, self.learner
         renamed = {name: getattr(config, own) for name, own in config.es_fields.items()}
-        # The actor starts as the learner's: ES's own initialisation (zero_init) has no say.
+        # The actor starts as the learner's: ES's own initialisation (zero_init, torch_init)
+        # has no say.
         es_config = project(
-            config, ESConfig, selection=config.es_update, zero_init=False, **renamed
-        )
+            config, ESConfig, selection=config.es_update, zero_init=False, torch_init=False,
+            **renamed,
+        )  # fmt: skip
         args = (self.env, self.env_params, self.horizon)
         self.es = ES(es_config, *args, actor=learner.actor, strategy=strategy)
         self.strategy = self.es.strategy
