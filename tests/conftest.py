@@ -1,19 +1,11 @@
 """Shared fixtures: small, cheap, and real (gymnax envs, JAX keys)."""
 
 import _thread
-import os
 import signal
 import threading
 import time
 
 import evoac
-
-# XLA's backend at optimisation level 0: the suite's programs are small and short, so
-# compiling them is most of its time, and level 0 compiles them in about 40% less. It rounds
-# differently from evoac's default level: no test compares with a figure recorded at the
-# default, except `tests/experiments/test_digests.py`, which runs its cells without this flag.
-FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
-os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAG}".strip()
 
 # Two CPU devices on any machine, so that the runner's split of seeds over devices is tested,
 # and evoac's XLA flags, as `evoac` runs: before anything imports JAX. The `evoac` processes
