@@ -194,8 +194,8 @@ def train(
         int | None,
         typer.Option(
             help="environments each seed steps side by side (a gymnasium/ID env: copies on the "
-            "host): --set of the field the algorithm's config names (num_envs for ppo, the E-PPOs "
-            "and a2c's nstep mode; episodes_per_update for episodic a2c)"
+            "host): --set of the field the algorithm's config names for it (a rollout's envs, or "
+            "an episodic update's episodes); refused where a population sets them"
         ),
     ] = None,
     resume: Annotated[
