@@ -1,12 +1,14 @@
-"""PPO on Pendulum-v1: evoac `ppo` against Stable-Baselines3 PPO and SBX PPO, in one run.
+"""PPO on Pendulum-v1: evoac `ppo` against Stable-Baselines3, SBX and Rejax PPO, in one run.
 
-    python benchmarks/ppo_pendulum.py --sb3-python PY --sbx-python PY    # the full run
+    python benchmarks/ppo_pendulum.py --sb3-python PY --sbx-python PY --rejax-python PY
     python benchmarks/ppo_pendulum.py --quick ...                        # minutes, small budgets
 
 Every configuration runs in a fresh process (whole-process time and peak RSS are honest), one
 at a time, but for the references' return runs, `--jobs` at a time (their throughput is
 measured alone, on a run of its own). The references need their own interpreters (torch;
-SBX pins its own JAX stack): `--sb3-python`, `--sbx-python` (default: this one).
+SBX and Rejax pin their own JAX stacks): `--sb3-python`, `--sbx-python` (default: this one),
+`--rejax-python` (default: none, Rejax not run; a venv with `rejax` and `gymnax==0.0.9`, the
+last gymnax whose `step` returns the five values rejax 0.1.3 unpacks).
 
 - **evoac**: `evoac.runner.train` of `ppo` with its Pendulum-v1 preset (`pendulum`) on gymnax
   Pendulum-v1, early stop off, one evaluation (100 greedy episodes: the mean action) at the
@@ -22,6 +24,10 @@ SBX pins its own JAX stack): `--sb3-python`, `--sbx-python` (default: this one).
   gamma 0.95, rewards normalised by `VecNormalize(norm_obs=False)`, 32x32 tanh, no gSDE): the
   "comparable settings" of the return-parity target. **SBX PPO**: `sbx.PPO` with rl-zoo's
   settings (gSDE where SBX has it), JAX on CPU.
+- **Rejax PPO (evoac's settings)**: `rejax.PPO` with the `pendulum` preset's settings (4 envs x
+  512 steps, 5 epochs x 4 minibatches, Adam 0.002 not annealed, gamma 0.95, rewards normalised,
+  32x32 tanh), its evaluation callback off, `jit(vmap(train))` over the same seeds for the same
+  steps on gymnax Pendulum-v1: steady time is the second call's, as evoac's.
 - **throughput**: a reference's steps/s is its `learn` over `--ref-steps` steps in a process
   of its own; its whole-process time for our amount of work is its start-up plus our steps at
   that rate (one seed per process: its cost per step does not depend on the seed count).
@@ -209,7 +215,40 @@ def worker_reference(system: str, steps: int, seed: int, evaluate: bool) -> dict
     }
 
 
-WORKERS = {"evoac": worker_evoac, "ceiling": worker_ceiling, "reference": worker_reference}
+def worker_rejax(seeds: int, steps: int) -> dict:
+    """Rejax's PPO with evoac's `pendulum` settings, `seeds` seeds vmapped: steady steps/s."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+    from rejax import PPO
+
+    algo = PPO.create(
+        env=ENV_ID, num_envs=4, num_steps=512, num_epochs=5, num_minibatches=4,
+        learning_rate=2e-3, gamma=0.95, gae_lambda=0.95, clip_eps=0.2, ent_coef=0.0,
+        vf_coef=0.5, max_grad_norm=0.5, normalize_rewards=True,
+        reward_normalization_discount=0.95, total_timesteps=steps, eval_freq=steps,
+        skip_initial_evaluation=True,
+        agent_kwargs={"hidden_layer_sizes": (32, 32), "activation": "tanh"},
+    )  # fmt: skip
+    algo = algo.replace(eval_callback=lambda *_: ())
+    train = jax.jit(jax.vmap(algo.train))
+    keys = jax.random.split(jax.random.PRNGKey(0), seeds)
+    start = time.perf_counter()
+    jax.block_until_ready(train(keys))
+    first_s = time.perf_counter() - start
+    start = time.perf_counter()
+    jax.block_until_ready(train(keys))
+    steady_s = time.perf_counter() - start
+    done = seeds * (steps // 2048) * 2048
+    return {"steps": done, "first_s": first_s, "steady_s": steady_s,
+            "steps_per_s": done / steady_s, "repeat_s": steady_s, "rss_mb": _rss_mb()}  # fmt: skip
+
+
+WORKERS = {
+    "evoac": worker_evoac,
+    "ceiling": worker_ceiling,
+    "reference": worker_reference,
+    "rejax": worker_rejax,
+}
 
 
 # ---- orchestration --------------------------------------------------------------------------
@@ -261,6 +300,14 @@ def returns_cell(values: list[float]) -> str:
     return f"{median:.0f} [{low:.0f}, {high:.0f}] | {share:.0%} | {share_250:.0%}"
 
 
+def rejax_ratio(steady: float, row: dict) -> str:
+    """evoac's steady steps/s over Rejax's at the same seeds and steps, this run."""
+    r = row.get("rejax")
+    if r is None or "error" in r:
+        return "–"
+    return f"{ratio(steady, r['steps_per_s']):.2f}x"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="small budgets: a smoke run")
@@ -275,6 +322,7 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="references' return runs at once")
     parser.add_argument("--sb3-python", default=sys.executable)
     parser.add_argument("--sbx-python", default=sys.executable)
+    parser.add_argument("--rejax-python", default=None, help="a venv with rejax (none: skip)")
     parser.add_argument("--out", type=Path, default=HERE / "PPO_RESULTS.md")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     parser.add_argument("args", nargs="?", default="[]", help=argparse.SUPPRESS)
@@ -299,7 +347,10 @@ def main() -> None:
         train = run_worker(sys.executable, "evoac", seeds, steps, 2 if seeds <= 100 else 1,
                            cache=cache.name)  # fmt: skip
         ceiling = run_worker(sys.executable, "ceiling", seeds, min(steps, 20_480))
-        rows.append({"seeds": seeds, "steps": steps, "train": train, "ceiling": ceiling})
+        rejax = run_worker(opts.rejax_python, "rejax", seeds, steps) if opts.rejax_python else None
+        rows.append(
+            {"seeds": seeds, "steps": steps, "train": train, "ceiling": ceiling, "rejax": rejax}
+        )
         log(f"evoac {seeds} seeds: {train if 'error' in train else round(train['process_s'], 1)}")
     timed = {}
     for system, python in pythons.items():
@@ -330,7 +381,7 @@ def render(opts, rows, timed, finals, started, load_start, load_end) -> str:
     cpu = cpu_name()
     base = {system: ref.get("steps_per_s") for system, ref in timed.items()}
     lines = [
-        "# PPO on Pendulum-v1: evoac against Stable-Baselines3 and SBX",
+        "# PPO on Pendulum-v1: evoac against Stable-Baselines3, SBX and Rejax",
         "",
         f"Generated by `python benchmarks/ppo_pendulum.py{' --quick' if opts.quick else ''}` on "
         f"{started}: {cpu}, {os.cpu_count()} cores, load average {load_start} at the start and "
@@ -343,8 +394,8 @@ def render(opts, rows, timed, finals, started, load_start, load_end) -> str:
         "",
         "| system | seeds | env steps per seed | steady steps/s | whole-process steps/s | "
         "compile s | process s | peak RSS MB | ceiling steps/s | steady / ceiling | "
-        "whole-process / SB3 (rl-zoo) | whole-process / SBX |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "whole-process / SB3 (rl-zoo) | whole-process / SBX | steady / Rejax |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in rows:
         t, c = row["train"], row["ceiling"]
@@ -361,7 +412,19 @@ def render(opts, rows, timed, finals, started, load_start, load_end) -> str:
             f"| evoac ppo ({t['preset']}) | {row['seeds']} | {row['steps']:,} | {fmt(steady)} | "
             f"{fmt(whole)} | {t['compile_s']:.1f} | {t['process_s']:.1f} | {t['rss_mb']:.0f} | "
             f"{fmt(c.get('steps_per_s'))} | {pct(ratio(steady, c.get('steps_per_s')))}"
-            f" | {fmt(vs['sb3-zoo'])}x | {fmt(vs['sbx-zoo'])}x |"
+            f" | {fmt(vs['sb3-zoo'])}x | {fmt(vs['sbx-zoo'])}x | {rejax_ratio(steady, row)} |"
+        )
+    for row in rows:
+        r = row.get("rejax")
+        if r is None:
+            continue
+        if "error" in r:
+            lines.append(f"| Rejax PPO | {row['seeds']} | {row['steps']:,} | error: {r['error']} |")
+            continue
+        lines.append(
+            f"| Rejax PPO (evoac's settings) | {row['seeds']} | {row['steps']:,} | "
+            f"{fmt(r['steps_per_s'])} | {fmt(r['steps'] / r['process_s'])} | – | "
+            f"{r['process_s']:.1f} | {r['rss_mb']:.0f} | – | – | – | – | – |"
         )
     names = {"sb3-zoo": "SB3 PPO (rl-zoo settings, 1 torch thread)",
              "sb3-evoac": "SB3 PPO (evoac's settings, 1 torch thread)",
